@@ -1,0 +1,160 @@
+"""Networks shared by every algorithm script: SimBa residual MLPs, the plain FlowRL stacks, RSNorm.
+
+Parameters are plain pytrees (dicts/lists of float32 arrays, no Python scalars as leaves), so they
+pass through jax.jit, jax.vmap, optax and jax.tree.map. `apply` works out the architecture from the
+keys present: {"proj", "blocks", "ln", "head"} is SimBa; {"layers", "norms"} is a plain stack
+(5 layers: critic, 3 layers: actor).
+
+Notation: Dense(x) = x W + b, LN(x) = g * (x - mu(x)) / sqrt(sigma^2(x) + 1e-6) + beta over the last
+axis (learnable g = 1, beta = 0 at init; eps 1e-6 as flax's default, used by FlowRL and SimBa).
+
+kind="simba" (Lee et al. 2024, SimBa, with SiLU):
+    h_0     = Dense_proj(x)                                       in -> hidden
+    h_{l+1} = h_l + W2_l SiLU(W1_l LN_l(h_l) + b1_l) + b2_l       hidden -> e*hidden -> hidden
+    y       = Dense_head(LN(h_L))                                 hidden -> out
+  Init: orthogonal weights, zero biases; gain 1 for proj and W1, gain 0.1 for W2 (so each block is
+  near the identity: ||h_{l+1} - h_l|| <= 0.1 ||LN(h_l)|| = 0.1 sqrt(hidden) at init, because W1 has
+  orthonormal rows, |SiLU(z)| <= |z| and ||W2||_op = 0.1), gain `out_scale` for the head.
+kind="plain_critic" (FlowRL critic/value):
+    Dense, LN, Dense, LN, GELU, Dense, LN, GELU, Dense, LN, Dense   (GELU: tanh approximation)
+kind="plain_actor" (FlowRL policy):
+    Dense, LN, ELU, Dense, LN, ELU, Dense
+  Plain init: Xavier-uniform weights (the last one times `out_scale`), zero biases.
+
+RSNorm (SimBa's running statistics normalisation, as gym's RunningMeanStd): state (mean, var, count)
+starts at (0, 1, 1e-4); a batch with mean m_b, population variance v_b, size n merges by Chan et al.:
+    d = m_b - mean, N = count + n, mean' = mean + d n / N,
+    var' = (var count + v_b n + d^2 count n / N) / N, count' = N,
+and normalisation is clip((x - mean) / sqrt(var + eps), -clip, clip).
+"""
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+LN_EPS = 1e-6
+KINDS = ("simba", "plain_critic", "plain_actor")
+_orthogonal = jax.nn.initializers.orthogonal
+_xavier = jax.nn.initializers.xavier_uniform()
+
+
+def _fold(key, i):
+    """Layer i's key (fold_in, so that e.g. proj/head keys do not depend on num_blocks)."""
+    return jax.random.fold_in(key, i)
+
+
+def _dense_init(key, d_in, d_out, w_init, scale=1.0):
+    w = w_init(key, (d_in, d_out), jnp.float32)
+    w = w if scale == 1.0 else scale * w  # (skips an eager op when unscaled)
+    return {"w": w, "b": jnp.zeros((d_out,), jnp.float32)}
+
+
+def _ln_init(d):
+    return {"scale": jnp.ones((d,), jnp.float32), "bias": jnp.zeros((d,), jnp.float32)}
+
+
+def _dense(p, x):
+    return x @ p["w"] + p["b"]
+
+
+def _ln(p, x):
+    mu = jnp.mean(x, axis=-1, keepdims=True)
+    var = jnp.mean(jnp.square(x - mu), axis=-1, keepdims=True)
+    return (x - mu) * jax.lax.rsqrt(var + LN_EPS) * p["scale"] + p["bias"]
+
+
+def init(key, in_dim: int, out_dim: int, hidden: int = 512, num_blocks: int = 2, expansion: int = 4,
+         kind: str = "simba", out_scale: float = 1.0) -> dict:
+    """Parameters of one network mapping (..., in_dim) -> (..., out_dim); see the module docstring."""
+    if kind not in KINDS:
+        raise ValueError(f"unknown kind {kind!r}; expected one of {KINDS}")
+    if kind == "simba":
+        blocks = [{
+            "ln": _ln_init(hidden),
+            "w1": _dense_init(_fold(key, 2 + 2 * i), hidden, expansion * hidden, _orthogonal(1.0)),
+            "w2": _dense_init(_fold(key, 3 + 2 * i), expansion * hidden, hidden, _orthogonal(1.0), 0.1),
+        } for i in range(num_blocks)]
+        return {
+            "proj": _dense_init(_fold(key, 0), in_dim, hidden, _orthogonal(1.0)),
+            "blocks": blocks,
+            "ln": _ln_init(hidden),
+            "head": _dense_init(_fold(key, 1), hidden, out_dim, _orthogonal(1.0), out_scale),
+        }
+    n_layers = 5 if kind == "plain_critic" else 3
+    dims = [in_dim] + [hidden] * (n_layers - 1) + [out_dim]
+    layers = [_dense_init(_fold(key, i), dims[i], dims[i + 1], _xavier, out_scale if i == n_layers - 1 else 1.0)
+              for i in range(n_layers)]
+    return {"layers": layers, "norms": [_ln_init(hidden) for _ in range(n_layers - 1)]}
+
+
+def simba_block(block: dict, x: jax.Array) -> jax.Array:
+    """One residual block: x + W2 SiLU(W1 LN(x))."""
+    return x + _dense(block["w2"], jax.nn.silu(_dense(block["w1"], _ln(block["ln"], x))))
+
+
+def apply(params: dict, x: jax.Array) -> jax.Array:
+    """(..., in_dim) -> (..., out_dim), any leading batch dims; the kind is read off params' keys."""
+    x = jnp.asarray(x, jnp.float32)
+    if "blocks" in params:
+        h = _dense(params["proj"], x)
+        for block in params["blocks"]:
+            h = simba_block(block, h)
+        return _dense(params["head"], _ln(params["ln"], h))
+    layers, norms = params["layers"], params["norms"]
+    if len(layers) == 5:  # plain_critic: Dense, LN, Dense, LN, GELU, Dense, LN, GELU, Dense, LN, Dense
+        h = _ln(norms[0], _dense(layers[0], x))
+        for i in (1, 2):
+            h = jax.nn.gelu(_ln(norms[i], _dense(layers[i], h)))
+        h = _ln(norms[3], _dense(layers[3], h))
+        return _dense(layers[4], h)
+    if len(layers) == 3:  # plain_actor: Dense, LN, ELU, Dense, LN, ELU, Dense
+        h = x
+        for i in (0, 1):
+            h = jax.nn.elu(_ln(norms[i], _dense(layers[i], h)))
+        return _dense(layers[2], h)
+    raise ValueError(f"unrecognised params structure with {len(layers)} plain layers")
+
+
+def init_ensemble(key, n: int, *args, **kwargs) -> dict:
+    """n independent copies stacked on a leading axis; member i is init(jax.random.split(key, n)[i], ...)."""
+    return jax.vmap(lambda k: init(k, *args, **kwargs))(jax.random.split(key, n))
+
+
+def apply_ensemble(params: dict, x: jax.Array) -> jax.Array:
+    """The same x through every member: (..., in_dim) -> (n, ..., out_dim)."""
+    return jax.vmap(apply, in_axes=(0, None))(params, x)
+
+
+def num_params(params) -> int:
+    return int(sum(leaf.size for leaf in jax.tree.leaves(params)))
+
+
+class RSNormState(NamedTuple):
+    mean: jax.Array   # (size,)
+    var: jax.Array    # (size,) population variance
+    count: jax.Array  # () float32 number of samples seen (plus the initial epsilon)
+
+
+def rsnorm_init(size: int, epsilon: float = 1e-4) -> RSNormState:
+    return RSNormState(jnp.zeros((size,), jnp.float32), jnp.ones((size,), jnp.float32),
+                       jnp.asarray(epsilon, jnp.float32))
+
+
+def rsnorm_update(state: RSNormState, batch: jax.Array) -> RSNormState:
+    """Merge a batch (N, size) or (..., size), flattened to rows, by Chan et al.'s parallel update."""
+    batch = jnp.asarray(batch, jnp.float32).reshape(-1, state.mean.shape[-1])
+    n = batch.shape[0]
+    if n == 0:
+        return state
+    b_mean = jnp.mean(batch, axis=0)
+    b_var = jnp.mean(jnp.square(batch - b_mean), axis=0)
+    delta = b_mean - state.mean
+    total = state.count + n
+    mean = state.mean + delta * (n / total)
+    m2 = state.var * state.count + b_var * n + jnp.square(delta) * (state.count * n / total)
+    return RSNormState(mean, m2 / total, total)
+
+
+def rsnorm_apply(state: RSNormState, x: jax.Array, clip: float = 10.0, eps: float = 1e-8) -> jax.Array:
+    return jnp.clip((x - state.mean) / jnp.sqrt(state.var + eps), -clip, clip)
