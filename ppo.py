@@ -1,0 +1,761 @@
+"""PPO on HumanoidBench's g1-window-v0 (MuJoCo MJX): one self-contained, fully jitted script.
+
+Schulman et al. 2017, "Proximal Policy Optimization Algorithms", arXiv 1707.06347, with generalised
+advantage estimation (Schulman et al. 2016, arXiv 1506.02438), in the style of PureJaxRL (Lu et al.
+2022): thousands of parallel MJX envs, and the rollout, GAE and every epoch of minibatch updates
+jitted together on the device.
+
+Policy: pi_theta(a|s) = N(mu_theta(s), diag(sigma^2)), log sigma a state-independent parameter vector
+(`log_std`), no tanh. The env clips actions to [-1, 1]; the rollout stores the UNCLIPPED sample and
+its log-probability, so the ratio below is that of the Gaussian policy, and the clipping is part of
+the environment's dynamics (as CleanRL and PureJaxRL do; the gradient is unbiased for the clipped
+env, at the price of probability mass beyond +-1 that all maps to the bounds). Critic: V_phi(s), a
+separate network. Both read RSNorm-normalised observations.
+
+Rollout of T = num_steps steps of N = num_envs envs: s_t, a_t, log pi_old(a_t|s_t), V(s_t), r_t,
+V(s'_t) with s'_t = final_obs (the transition's next observation before any auto-reset),
+terminated_t and done_t = terminated_t or truncated_t. GAE(lambda), a reverse lax.scan (`gae`):
+    delta_t = r_t + gamma (1 - terminated_t) V(s'_t) - V(s_t)
+    A_t     = delta_t + gamma lambda (1 - done_t) A_{t+1},   A_T = 0
+    R_t     = A_t + V(s_t)                                   (value target)
+Time limits: at a truncation s'_t is the pre-reset observation and gamma V(s'_t) IS added (the time
+limit is not part of the observed state, so the return goes on beyond it; Pardo et al. 2018); at a
+termination nothing is bootstrapped. done_t cuts the recursion at either kind of episode end, as step
+t+1 belongs to the next episode. At the rollout's last step (not done) V(s'_{T-1}) = V(s_T) is the
+usual bootstrap.
+
+Loss of one minibatch (A normalised to zero mean, unit std per minibatch, `norm_adv`):
+    rho   = exp(log pi_theta(a|s) - log pi_old(a|s))
+    L_pi  = mean max(-A rho, -A clip(rho, 1 - eps, 1 + eps))                        (clipped surrogate)
+    L_V   = 0.5 mean (V_phi(s) - R)^2,  or with --clip-vloss
+            0.5 mean max((V_phi(s) - R)^2, (V_old + clip(V_phi(s) - V_old, -eps, eps) - R)^2)
+    H     = sum_i (log sigma_i + 0.5 log(2 pi e))                                   (entropy)
+    L     = L_pi - ent_coef H + vf_coef L_V
+one Adam (eps 1e-5) step on all parameters after clipping the global gradient norm to max_grad_norm;
+update_epochs epochs over num_minibatches minibatches, reshuffled every epoch. Diagnostics:
+approx_kl = mean((rho - 1) - log rho) (Schulman's k3 estimator, as CleanRL), clipfrac = mean(|rho - 1| > eps).
+
+Choices, against PureJaxRL's and CleanRL's ppo_continuous_action.py:
+  * Truncations bootstrap from V(final_obs) (above). Both references treat a truncation as a
+    termination (PureJaxRL's `done`, CleanRL's `next_done = terminations | truncations`).
+  * Networks: separate actor and critic from simba.py (SimBa, or the plain FlowRL stacks with
+    --network plain) instead of 2 x 64 tanh MLPs. The actor's head starts at scale 0.01 and the
+    critic's at 1.0 (the references' orthogonal gains); log_std starts at init_log_std (0, as both).
+  * Observations: RSNorm (SimBa), updated with every env step's batch before acting (as their
+    NormalizeVecObs / NormalizeObservation wrappers) and skipped for a batch holding a non-finite
+    observation, clipped to +-obs_clip (CleanRL: 10; PureJaxRL: no clip). The rollout stores the
+    normalised observation, so log pi_old and the update see the same inputs.
+  * Rewards (--norm-reward, default on, as both): r / sqrt(Var[G] + 1e-8), G a per-env discounted
+    running return G <- gamma G + r, reset after an episode's last step, Var by RSNorm's merge
+    (PureJaxRL's NormalizeVecReward; CleanRL's NormalizeReward, which also clips to +-10: we do not).
+    Returns in the logs are always the env's raw returns.
+  * Value clipping is a flag (--clip-vloss, default on as CleanRL; PureJaxRL always clips);
+    Andrychowicz et al. 2021 found it does not help, try --no-clip-vloss.
+  * Defaults: 2048 envs x 32 steps = 65,536 transitions per iteration, 32 minibatches of 2,048,
+    4 epochs (PureJaxRL: 2048 x 10, 32 minibatches, 4 epochs; CleanRL: 1 x 2048, 32, 10), lr 3e-4
+    without annealing (PureJaxRL's; CleanRL anneals: --anneal-lr), gamma 0.99, lambda 0.95, eps 0.2,
+    ent_coef 0, vf_coef 0.5, max_grad_norm 0.5 (both). 50M env steps (PureJaxRL's default; the source
+    study's PPO reports 19-21 at 20M).
+  * Logged losses are averaged over every accepted minibatch update of a chunk (CleanRL logs the last).
+  * One iteration = one rollout + GAE + update_epochs x num_minibatches updates; `chunk` is one jitted
+    lax.scan over `iterations_per_chunk` iterations, `train` composes init, chunks and evaluate in pure
+    JAX (jax.vmap(train) trains seeds in parallel; so does --num-seeds). No warm-up.
+  * Non-finite guard: a minibatch update that yields a non-finite loss or parameter is undone (the
+    last good parameters and optimiser state are kept), its step and quantity recorded, and the Python
+    loop stops (exit code 1) without checkpointing, so the last checkpoint holds good parameters.
+"""
+
+import csv
+import dataclasses
+import functools
+import math
+import os
+import pickle
+import sys
+import time
+from dataclasses import dataclass
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import tyro
+
+import simba
+from g1_window_env import SUCCESS_RETURN
+
+
+@dataclass
+class Args:
+    exp_name: str = os.path.splitext(os.path.basename(__file__))[0]
+    """experiment name; each seed logs to runs/<exp_name>__<seed>__<unix time>/"""
+    seed: int = 1
+    """seed of the first run; --num-seeds K trains seeds seed .. seed+K-1"""
+    num_seeds: int = 1
+    """seeds trained at once with jax.vmap (each logs and checkpoints to its own run dir)"""
+    impl: str = "auto"
+    """MJX implementation for g1_window_env.EnvConfig: "auto" (warp on GPU when installed, else jax), "jax", "warp" """
+    total_timesteps: int = 50_000_000
+    """env steps per seed (the last chunk may overshoot by less than one chunk)"""
+    num_envs: int = 2048
+    """parallel training envs per seed"""
+    num_steps: int = 32
+    """rollout length: steps of every env per iteration; one iteration's batch is num_envs * num_steps
+    transitions (65,536 at the defaults)"""
+    iterations_per_chunk: int = 1
+    """rollout + update iterations per jitted chunk (one lax.scan); one CSV row and progress line per chunk"""
+    update_epochs: int = 4
+    """passes over each rollout's batch (reshuffled into minibatches every pass)"""
+    num_minibatches: int = 32
+    """minibatches per epoch; each holds num_envs * num_steps / num_minibatches transitions (2,048 at the defaults)"""
+    learning_rate: float = 3e-4
+    """Adam learning rate of all parameters"""
+    anneal_lr: bool = False
+    """anneal the learning rate linearly to 0 over total_timesteps, per iteration (as CleanRL); a resumed
+    run with another total_timesteps continues on the new schedule"""
+    gamma: float = 0.99
+    """discount factor"""
+    gae_lambda: float = 0.95
+    """lambda of GAE(lambda)"""
+    clip_coef: float = 0.2
+    """eps of the clipped surrogate (and of the value clipping)"""
+    clip_vloss: bool = True
+    """clip the value update to +-clip_coef around the rollout's values (CleanRL's clipped value loss)"""
+    norm_adv: bool = True
+    """normalise advantages to zero mean and unit std per minibatch"""
+    ent_coef: float = 0.0
+    """coefficient of the entropy bonus"""
+    vf_coef: float = 0.5
+    """coefficient of the value loss"""
+    max_grad_norm: float = 0.5
+    """clip the global norm of the gradient (actor, log_std and critic together) to this"""
+    norm_reward: bool = True
+    """divide rewards by the running std of a per-env discounted return (PureJaxRL's NormalizeVecReward)"""
+    init_log_std: float = 0.0
+    """initial log standard deviation of every action dimension (state-independent, learned)"""
+    network: str = "simba"
+    """network family: "simba" (residual SimBa blocks, SPEC section 4) or "plain" (the original FlowRL MLPs)"""
+    hidden: int = 256
+    """hidden width of the actor and the critic (PPO's 65k-transition batches x 4 epochs make the update's
+    cost grow with the width squared: 256 is a quarter of flowrl.py's 512)"""
+    expansion: int = 4
+    """SimBa block's inner expansion factor (inner width = expansion * hidden)"""
+    critic_blocks: int = 2
+    """SimBa blocks of the critic V(s) (SPEC section 4: 2 for a value network)"""
+    actor_blocks: int = 2
+    """SimBa blocks of the actor mu(s)"""
+    obs_clip: float = 10.0
+    """RSNorm-normalised observations are clipped to +-obs_clip"""
+    num_eval_envs: int = 16
+    """parallel evaluation episodes per seed (only each env's first episode counts)"""
+    eval_every: int = 1_000_000
+    """evaluate every this many env steps, and at the end"""
+    eval_max_steps: int = 0
+    """evaluation horizon in env steps; 0 means the env's episode length (1000 for g1-window-v0)"""
+    eval_deterministic: bool = True
+    """evaluate with the mean action mu(s); otherwise with sampled actions like training"""
+    checkpoint_every: int = 1_000_000
+    """write runs/<run_name>/checkpoint.pkl every this many env steps, and at the end"""
+    resume: str | None = None
+    """path of a checkpoint.pkl to continue from (same args; total_timesteps, eval_every and
+    checkpoint_every may change); appends to the same metrics.csv"""
+
+
+# Fields a resumed run may change; every other field must match the checkpoint's.
+RESUMABLE_CHANGES = ("total_timesteps", "eval_every", "checkpoint_every", "resume")
+NETWORKS = {"simba": ("simba", "simba"), "plain": ("plain_critic", "plain_actor")}  # (critic kind, actor kind)
+EVAL_KEYS = ("eval/episodic_return", "eval/episodic_length", "eval/success_rate")
+ACTOR_OUT_SCALE = 0.01  # the actor head's init scale (CleanRL/PureJaxRL: orthogonal gain 0.01)
+
+
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def validate_args(args: Args) -> None:
+    """Raise ValueError naming the offending flag, before any env is built or anything compiled."""
+
+    def need(ok, message):
+        if not ok:
+            raise ValueError(message)
+
+    positive = ["num_seeds", "total_timesteps", "num_envs", "num_steps", "iterations_per_chunk", "update_epochs",
+                "num_minibatches", "hidden", "expansion", "critic_blocks", "actor_blocks", "num_eval_envs",
+                "eval_every", "checkpoint_every"]
+    for name in positive:
+        value = getattr(args, name)
+        need(isinstance(value, int) and value > 0, f"{_flag(name)} must be a positive integer, got {value!r}")
+    for name in ["eval_max_steps"]:
+        need(getattr(args, name) >= 0, f"{_flag(name)} must be >= 0, got {getattr(args, name)!r}")
+    need(math.isfinite(args.learning_rate) and args.learning_rate > 0,
+         f"--learning-rate must be a positive finite number, got {args.learning_rate!r}")
+    need(0.0 <= args.gamma <= 1.0, f"--gamma must lie in [0, 1], got {args.gamma!r}")
+    need(0.0 <= args.gae_lambda <= 1.0, f"--gae-lambda must lie in [0, 1], got {args.gae_lambda!r}")
+    need(math.isfinite(args.clip_coef) and args.clip_coef > 0,
+         f"--clip-coef must be a positive finite number, got {args.clip_coef!r}")
+    need(math.isfinite(args.ent_coef) and args.ent_coef >= 0,
+         f"--ent-coef must be a finite number >= 0, got {args.ent_coef!r}")
+    need(math.isfinite(args.vf_coef) and args.vf_coef > 0,
+         f"--vf-coef must be a positive finite number, got {args.vf_coef!r}")
+    need(math.isfinite(args.max_grad_norm) and args.max_grad_norm > 0,
+         f"--max-grad-norm must be a positive finite number, got {args.max_grad_norm!r}")
+    need(math.isfinite(args.init_log_std), f"--init-log-std must be finite, got {args.init_log_std!r}")
+    need(args.network in NETWORKS, f"--network must be one of {sorted(NETWORKS)}, got {args.network!r}")
+    need(args.obs_clip > 0, f"--obs-clip must be positive, got {args.obs_clip!r}")
+    batch = args.num_envs * args.num_steps
+    need(batch % args.num_minibatches == 0,
+         f"--num-envs * --num-steps ({args.num_envs} * {args.num_steps} = {batch}) must be divisible by "
+         f"--num-minibatches ({args.num_minibatches}): change --num-minibatches or --num-steps")
+    need(not args.norm_adv or batch // args.num_minibatches >= 2,
+         f"--num-minibatches ({args.num_minibatches}) leaves minibatches of {batch // args.num_minibatches} "
+         "transition(s): --norm-adv needs at least 2 per minibatch")
+
+
+# ---------------------------------------------------------------------------------------------------
+# Networks and the distribution: actor mu(s) with a state-independent log_std, critic V(s).
+# ---------------------------------------------------------------------------------------------------
+
+def init_params(key: jax.Array, args: Args, obs_size: int, action_size: int) -> dict:
+    """PPO's parameters: actor mu_theta, its log_std vector and the critic V_phi (separate networks).
+
+    jax 0.10's CPU backend can deadlock on machines with few cores when one jitted program runs several batched
+    (vmapped) QRs, which the orthogonal initialiser uses; so vmapped `init` builds seeds' networks one after
+    another (custom_vmap + lax.map) and `run` initialises seeds one at a time (as flowrl.py)."""
+    critic_kind, actor_kind = NETWORKS[args.network]
+    k_actor, k_critic = jax.random.split(key)
+    net = dict(hidden=args.hidden, expansion=args.expansion)
+    return {
+        "actor": simba.init(k_actor, obs_size, action_size, num_blocks=args.actor_blocks, kind=actor_kind,
+                            out_scale=ACTOR_OUT_SCALE, **net),
+        "log_std": jnp.full((action_size,), args.init_log_std, jnp.float32),
+        "critic": simba.init(k_critic, obs_size, 1, num_blocks=args.critic_blocks, kind=critic_kind, **net),
+    }
+
+
+def value_fn(critic_params: dict, obs: jax.Array) -> jax.Array:
+    """V_phi(s): (..., obs_size) -> (...)."""
+    return simba.apply(critic_params, obs)[..., 0]
+
+
+def gaussian_log_prob(mean: jax.Array, log_std: jax.Array, action: jax.Array) -> jax.Array:
+    """log N(action; mean, diag(exp(2 log_std))), summed over the last axis."""
+    z = (action - mean) * jnp.exp(-log_std)
+    return jnp.sum(-0.5 * jnp.square(z) - log_std - 0.5 * jnp.log(2.0 * jnp.pi), -1)
+
+
+def gaussian_entropy(log_std: jax.Array) -> jax.Array:
+    """H = sum_i (log sigma_i + 0.5 log(2 pi e)) of the diagonal Gaussian."""
+    return jnp.sum(log_std + 0.5 * jnp.log(2.0 * jnp.pi * jnp.e), -1)
+
+
+# ---------------------------------------------------------------------------------------------------
+# GAE and the losses (pure functions of arrays; see the header for the equations).
+# ---------------------------------------------------------------------------------------------------
+
+def gae(rewards, values, next_values, terminated, done, gamma: float, lam: float):
+    """GAE(lambda) over time-major (T, ...) arrays by a reverse lax.scan -> (advantages, returns).
+
+    next_values[t] = V(final_obs_t), the value of the transition's next observation before any auto-reset;
+    it is bootstrapped unless terminated[t]; done[t] (terminated or truncated) cuts the trace."""
+    def step(next_advantage, x):
+        r, v, next_v, term, d = x
+        delta = r + gamma * (1.0 - term) * next_v - v
+        advantage = delta + gamma * lam * (1.0 - d) * next_advantage
+        return advantage, advantage
+
+    xs = (rewards, values, next_values, terminated, done)
+    _, advantages = jax.lax.scan(step, jnp.zeros_like(values[0]), xs, reverse=True)
+    return advantages, advantages + values
+
+
+def normalize_advantages(advantages: jax.Array) -> jax.Array:
+    return (advantages - jnp.mean(advantages)) / (jnp.std(advantages) + 1e-8)
+
+
+def policy_loss(log_prob, old_log_prob, advantages, clip_coef: float):
+    """Clipped surrogate mean max(-A rho, -A clip(rho, 1 -+ eps)) -> (loss, approx_kl, clipfrac)."""
+    log_ratio = log_prob - old_log_prob
+    ratio = jnp.exp(log_ratio)
+    loss = jnp.mean(jnp.maximum(-advantages * ratio, -advantages * jnp.clip(ratio, 1.0 - clip_coef, 1.0 + clip_coef)))
+    approx_kl = jnp.mean((ratio - 1.0) - log_ratio)
+    clipfrac = jnp.mean((jnp.abs(ratio - 1.0) > clip_coef).astype(jnp.float32))
+    return loss, approx_kl, clipfrac
+
+
+def value_loss(values, old_values, returns, clip_coef: float, clip: bool):
+    """0.5 mean (V - R)^2, or with `clip` 0.5 mean max((V - R)^2, (V_old + clip(V - V_old, -eps, eps) - R)^2)."""
+    unclipped = jnp.square(values - returns)
+    if not clip:
+        return 0.5 * jnp.mean(unclipped)
+    clipped = old_values + jnp.clip(values - old_values, -clip_coef, clip_coef)
+    return 0.5 * jnp.mean(jnp.maximum(unclipped, jnp.square(clipped - returns)))
+
+
+class Minibatch(NamedTuple):
+    obs: jax.Array         # (B, obs_size) normalised observations
+    action: jax.Array      # (B, action_size) unclipped sampled actions
+    log_prob: jax.Array    # (B,) log pi_old(a|s)
+    value: jax.Array       # (B,) V_old(s)
+    advantage: jax.Array   # (B,) GAE advantages (unnormalised)
+    ret: jax.Array         # (B,) value targets A + V_old
+
+
+def ppo_loss(params: dict, mb: Minibatch, args: Args):
+    """L = L_pi - ent_coef H + vf_coef L_V on one minibatch -> (loss, metrics)."""
+    mean = simba.apply(params["actor"], mb.obs)
+    log_prob = gaussian_log_prob(mean, params["log_std"], mb.action)
+    advantages = normalize_advantages(mb.advantage) if args.norm_adv else mb.advantage
+    pg_loss, approx_kl, clipfrac = policy_loss(log_prob, mb.log_prob, advantages, args.clip_coef)
+    v_loss = value_loss(value_fn(params["critic"], mb.obs), mb.value, mb.ret, args.clip_coef, args.clip_vloss)
+    entropy = gaussian_entropy(params["log_std"])
+    loss = pg_loss - args.ent_coef * entropy + args.vf_coef * v_loss
+    return loss, {"losses/policy_loss": pg_loss, "losses/value_loss": v_loss, "losses/entropy": entropy,
+                  "losses/approx_kl": approx_kl, "losses/clipfrac": clipfrac}
+
+
+# ---------------------------------------------------------------------------------------------------
+# One gradient update.
+# ---------------------------------------------------------------------------------------------------
+
+class Learner(NamedTuple):
+    params: dict     # "actor", "log_std", "critic"
+    opt_state: Any   # state of the clipped Adam over all of params
+
+
+def _global_norm(tree) -> jax.Array:
+    return jnp.sqrt(sum(jnp.sum(jnp.square(x)) for x in jax.tree.leaves(tree)))
+
+
+def make_optimizer(args: Args):
+    """Global-norm clipping then Adam's scaling (eps 1e-5, as both references); `update` applies -lr."""
+    return optax.flatten(optax.chain(optax.clip_by_global_norm(args.max_grad_norm), optax.scale_by_adam(eps=1e-5)))
+
+
+def update(args: Args, tx, learner: Learner, mb: Minibatch, learning_rate: jax.Array):
+    """One Adam step on the PPO loss of minibatch `mb` -> (learner, metrics)."""
+    (loss, metrics), grads = jax.value_and_grad(ppo_loss, has_aux=True)(learner.params, mb, args)
+    updates, opt_state = tx.update(grads, learner.opt_state, learner.params)
+    updates = jax.tree.map(lambda u: -learning_rate * u, updates)
+    learner = Learner(optax.apply_updates(learner.params, updates), opt_state)
+    return learner, {**metrics, "losses/loss": loss, "losses/grad_norm": _global_norm(grads)}
+
+
+# ---------------------------------------------------------------------------------------------------
+# Training: init, chunk, evaluate, train.
+# ---------------------------------------------------------------------------------------------------
+
+class Transition(NamedTuple):
+    obs: jax.Array         # (N, obs_size) normalised s_t
+    action: jax.Array      # (N, action_size) unclipped a_t
+    log_prob: jax.Array    # (N,) log pi_old(a_t|s_t)
+    value: jax.Array       # (N,) V(s_t)
+    reward: jax.Array      # (N,) r_t (scaled when norm_reward)
+    next_value: jax.Array  # (N,) V(final_obs_t)
+    terminated: jax.Array  # (N,)
+    done: jax.Array        # (N,) terminated or truncated
+
+
+class TrainState(NamedTuple):
+    learner: Learner
+    obs_norm: simba.RSNormState
+    reward_norm: simba.RSNormState     # statistics of the discounted return G (size 1), for norm_reward
+    running_return: jax.Array          # (num_envs,) G of every training env
+    env_state: Any                     # batched EnvState of the training envs
+    key: jax.Array
+    step: jax.Array                    # () int32 batched env steps so far; global step = step * num_envs
+    nonfinite_env_steps: jax.Array     # () int32 env steps the env flagged info['nonfinite'] so far
+    error_step: jax.Array              # () int32 global step of the first rejected update, -1 if none
+    error: dict                        # quantity -> bool: which were non-finite at that update
+
+
+class TrainFns(NamedTuple):
+    init: Callable      # key -> TrainState
+    chunk: Callable     # TrainState -> (TrainState, metrics)
+    evaluate: Callable  # (TrainState, key) -> metrics
+    train: Callable     # key -> (TrainState, metrics)
+    rollout: Callable   # TrainState -> (TrainState, Transition (num_steps, num_envs, ...), env metrics)
+    num_chunks: int     # chunks `train` runs to reach total_timesteps
+
+
+def _all_finite(tree) -> jax.Array:
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)]))
+
+
+def _masked_mean(values: jax.Array, mask: jax.Array) -> jax.Array:
+    return jnp.sum(jnp.where(mask, values, 0.0)) / jnp.maximum(jnp.sum(mask), 1)
+
+
+def make_train(args: Args, env, eval_env=None) -> TrainFns:
+    """Pure functions for one seed; batch seeds with jax.vmap. `args` is static configuration."""
+    eval_env = env if eval_env is None else eval_env
+    obs_size, action_size, n = env.observation_size, env.action_size, args.num_envs
+    tx = make_optimizer(args)
+    steps_per_chunk = args.num_steps * args.iterations_per_chunk
+    num_chunks = math.ceil(math.ceil(args.total_timesteps / n) / steps_per_chunk)
+    num_iterations = num_chunks * args.iterations_per_chunk
+    batch_size = n * args.num_steps
+    minibatch_size = batch_size // args.num_minibatches
+    eval_steps = args.eval_max_steps or eval_env.episode_length
+
+    def normalize(obs_norm, obs):
+        return simba.rsnorm_apply(obs_norm, obs, clip=args.obs_clip)
+
+    @jax.custom_batching.custom_vmap
+    def make_learner(key):
+        params = init_params(key, args, obs_size, action_size)
+        return Learner(params, tx.init(params))
+
+    @make_learner.def_vmap
+    def _(axis_size, in_batched, keys):  # vmapped over seeds: one seed after another (see init_params)
+        learners = jax.lax.map(make_learner, keys)
+        return learners, jax.tree.map(lambda _: True, learners)
+
+    # Names of the quantities the non-finite guard checks, read off one abstract update.
+    learner_shape = jax.eval_shape(make_learner, jax.random.PRNGKey(0))
+    mb_shape = Minibatch(jnp.zeros((2, obs_size)), jnp.zeros((2, action_size)), *[jnp.zeros(2)] * 4)
+    _, m_shape = jax.eval_shape(functools.partial(update, args, tx), learner_shape, mb_shape, jnp.float32(1.0))
+    checked = sorted(m_shape) + [f"params/{name}" for name in sorted(learner_shape.params)]
+
+    def init(key):
+        k_params, k_env, k_state = jax.random.split(key, 3)
+        zero = jnp.zeros((), jnp.int32)
+        return TrainState(
+            learner=make_learner(k_params), obs_norm=simba.rsnorm_init(obs_size), reward_norm=simba.rsnorm_init(1),
+            running_return=jnp.zeros(n), env_state=jax.vmap(env.reset)(jax.random.split(k_env, n)), key=k_state,
+            step=zero, nonfinite_env_steps=zero, error_step=zero - 1,
+            error={name: jnp.zeros((), bool) for name in checked})
+
+    def env_step(state: TrainState, key):
+        """One batched env step with the current policy (+ RSNorm updates) -> (state, (transition, env metrics))."""
+        params = state.learner.params
+        obs = state.env_state.obs
+        obs_ok = jnp.all(jnp.isfinite(obs))
+        obs_norm = jax.tree.map(lambda new, old: jnp.where(obs_ok, new, old),
+                                simba.rsnorm_update(state.obs_norm, obs), state.obs_norm)
+        norm_obs = normalize(obs_norm, obs)
+        mean = simba.apply(params["actor"], norm_obs)
+        action = mean + jnp.exp(params["log_std"]) * jax.random.normal(key, mean.shape)
+        env_state = jax.vmap(env.step)(state.env_state, action)  # the env clips to [-1, 1]
+        info = env_state.info
+        done = ((env_state.terminated + env_state.truncated) > 0).astype(jnp.float32)
+        reward, reward_norm, running_return = env_state.reward, state.reward_norm, state.running_return
+        if args.norm_reward:
+            running_return = args.gamma * running_return + reward
+            ok = jnp.all(jnp.isfinite(running_return))
+            reward_norm = jax.tree.map(lambda new, old: jnp.where(ok, new, old),
+                                       simba.rsnorm_update(reward_norm, running_return[:, None]), reward_norm)
+            reward = reward / jnp.sqrt(reward_norm.var[0] + 1e-8)
+            running_return = jnp.where((done > 0) | ~jnp.isfinite(running_return), 0.0, running_return)
+        transition = Transition(
+            obs=norm_obs, action=action, log_prob=gaussian_log_prob(mean, params["log_std"], action),
+            value=value_fn(params["critic"], norm_obs), reward=reward,
+            next_value=value_fn(params["critic"], normalize(obs_norm, env_state.final_obs)),
+            terminated=env_state.terminated, done=done)
+        env_metrics = {
+            "return_sum": jnp.sum(jnp.where(done > 0, info["episode_return"], 0.0)),
+            "length_sum": jnp.sum(jnp.where(done > 0, info["episode_length"], 0.0)),
+            "episodes": jnp.sum(done),
+            **{f"reward_terms/{k}": jnp.mean(v) for k, v in info["terms"].items()},
+        }
+        state = state._replace(
+            obs_norm=obs_norm, reward_norm=reward_norm, running_return=running_return, env_state=env_state,
+            step=state.step + 1,
+            nonfinite_env_steps=state.nonfinite_env_steps + jnp.sum(info["nonfinite"] > 0).astype(jnp.int32))
+        return state, (transition, env_metrics)
+
+    def guarded_update(state, mb_and_lr):
+        """One minibatch update; undone (first occurrence recorded) if a loss or parameter is non-finite."""
+        mb, learning_rate = mb_and_lr
+        learner, metrics = update(args, tx, state.learner, mb, learning_rate)
+        bad = {name: ~jnp.isfinite(v) for name, v in metrics.items()}
+        bad.update({f"params/{name}": ~_all_finite(p) for name, p in learner.params.items()})
+        any_bad = jnp.any(jnp.stack(list(bad.values())))
+        learner = jax.tree.map(lambda new, old: jnp.where(any_bad, old, new), learner, state.learner)
+        first = any_bad & (state.error_step < 0)
+        state = state._replace(
+            learner=learner,
+            error_step=jnp.where(first, state.step * n, state.error_step),
+            error={name: jnp.where(first, bad[name], v) for name, v in state.error.items()})
+        return state, (metrics, ~any_bad)
+
+    def rollout(state: TrainState):
+        """num_steps batched env steps with the current policy -> (state, time-major Transition, env metrics)."""
+        key, k_rollout = jax.random.split(state.key)
+        state, (traj, env_metrics) = jax.lax.scan(env_step, state._replace(key=key),
+                                                  jax.random.split(k_rollout, args.num_steps))
+        return state, traj, env_metrics
+
+    def iteration(state: TrainState, _):
+        """Rollout of num_steps steps, GAE, then update_epochs x num_minibatches guarded updates."""
+        iteration_index = state.step // args.num_steps
+        if args.anneal_lr:
+            learning_rate = args.learning_rate * (1.0 - iteration_index.astype(jnp.float32) / num_iterations)
+        else:
+            learning_rate = jnp.float32(args.learning_rate)
+        state, traj, env_metrics = rollout(state)
+        advantages, returns = gae(traj.reward, traj.value, traj.next_value, traj.terminated, traj.done,
+                                  args.gamma, args.gae_lambda)
+        flat = lambda x: x.reshape(batch_size, *x.shape[2:])  # noqa: E731
+        batch = Minibatch(flat(traj.obs), flat(traj.action), flat(traj.log_prob), flat(traj.value),
+                          flat(advantages), flat(returns))
+
+        def epoch(state, _):
+            key, k_perm = jax.random.split(state.key)
+            perm = jax.random.permutation(k_perm, batch_size)
+            mbs = jax.tree.map(lambda x: x[perm].reshape(args.num_minibatches, minibatch_size, *x.shape[1:]), batch)
+            lrs = jnp.full(args.num_minibatches, learning_rate)
+            return jax.lax.scan(guarded_update, state._replace(key=key), (mbs, lrs))
+
+        state, (metrics, ok) = jax.lax.scan(epoch, state, None, length=args.update_epochs)
+        residual = jnp.var(returns - traj.value)
+        explained = jnp.where(jnp.var(returns) > 0, 1.0 - residual / jnp.var(returns), jnp.nan)
+        extra = {"losses/explained_variance": explained, "charts/learning_rate": learning_rate,
+                 "charts/action_std": jnp.mean(jnp.exp(state.learner.params["log_std"])),
+                 "charts/reward_scale": (1.0 / jnp.sqrt(state.reward_norm.var[0] + 1e-8) if args.norm_reward
+                                         else jnp.float32(1.0))}
+        return state, (env_metrics, metrics, ok, extra)
+
+    def chunk(state: TrainState):
+        state, (env_m, m, ok, extra) = jax.lax.scan(iteration, state, None, length=args.iterations_per_chunk)
+        episodes = jnp.sum(env_m.pop("episodes"))
+        metrics = {
+            "charts/episodic_return": jnp.sum(env_m.pop("return_sum")) / jnp.where(episodes > 0, episodes, jnp.nan),
+            "charts/episodic_length": jnp.sum(env_m.pop("length_sum")) / jnp.where(episodes > 0, episodes, jnp.nan),
+            "charts/episodes": episodes.astype(jnp.float32),
+            "charts/nonfinite_env_steps": state.nonfinite_env_steps.astype(jnp.float32),
+            "charts/rejected_updates": jnp.sum(~ok).astype(jnp.float32),
+            **{k: jnp.mean(v) for k, v in env_m.items()},
+            **{k: _masked_mean(v, ok) for k, v in m.items()},
+            **{k: jnp.mean(jnp.asarray(v, jnp.float32)) for k, v in extra.items()},
+        }
+        return state, metrics
+
+    def evaluate(state: TrainState, key: jax.Array) -> dict:
+        """num_eval_envs episodes of at most eval_steps steps; only each env's first episode counts."""
+        m = args.num_eval_envs
+        k_reset, k_noise = jax.random.split(key)
+        params, obs_norm = state.learner.params, state.obs_norm
+
+        def body(carry, k):
+            env_state, ret, length, success, finished = carry
+            action = simba.apply(params["actor"], normalize(obs_norm, env_state.obs))
+            if not args.eval_deterministic:
+                action = action + jnp.exp(params["log_std"]) * jax.random.normal(k, action.shape)
+            env_state = jax.vmap(eval_env.step)(env_state, action)
+            live = ~finished
+            done = (env_state.terminated + env_state.truncated) > 0
+            ret = ret + jnp.where(live, env_state.reward, 0.0)
+            success = jnp.where(live & done, env_state.info["success"] > 0, success)
+            return (env_state, ret, length + live, success, finished | done), None
+
+        env_state = jax.vmap(eval_env.reset)(jax.random.split(k_reset, m))
+        zeros = jnp.zeros(m)
+        carry = (env_state, zeros, zeros, jnp.zeros(m, bool), jnp.zeros(m, bool))
+        _, ret, length, success, finished = jax.lax.scan(body, carry, jax.random.split(k_noise, eval_steps))[0]
+        success = jnp.where(finished, success, ret >= SUCCESS_RETURN)  # rewards are >= 0 on g1-window-v0
+        return dict(zip(EVAL_KEYS, (jnp.mean(ret), jnp.mean(length), jnp.mean(success.astype(jnp.float32)))))
+
+    def train(key: jax.Array):
+        k_init, k_eval = jax.random.split(key)
+        state, metrics = jax.lax.scan(lambda s, _: chunk(s), init(k_init), None, length=num_chunks)
+        return state, {**metrics, **evaluate(state, k_eval)}
+
+    return TrainFns(init, chunk, evaluate, train, rollout, num_chunks)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Checkpoints: one pickle of numpy arrays per seed, written atomically.
+# ---------------------------------------------------------------------------------------------------
+
+def save_checkpoint(path: str, args: Args, state: TrainState, seed_index: int, run_names: list, global_step: int):
+    state = jax.tree.map(lambda x: np.asarray(x[seed_index]), jax.device_get(state))
+    payload = {
+        "format": "ppo-g1-checkpoint-1", "args": dataclasses.asdict(args), "seed_index": seed_index,
+        "run_names": list(run_names), "global_step": int(global_step), "state": jax.tree.leaves(state),
+    }
+    tmp = f"{path}.tmp"
+    with open(tmp, "wb") as f:
+        pickle.dump(payload, f, protocol=pickle.HIGHEST_PROTOCOL)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def load_checkpoints(path: str, template: TrainState):
+    """Load `path` and its sibling seeds' checkpoints; stack them on the template's structure (leading seed axis).
+
+    Returns (state, payload of `path`)."""
+    with open(path, "rb") as f:
+        first = pickle.load(f)
+    root = os.path.dirname(os.path.dirname(os.path.abspath(path)))
+    payloads = []
+    for i, name in enumerate(first["run_names"]):
+        if i == first["seed_index"]:
+            payloads.append(first)
+            continue
+        with open(os.path.join(root, name, "checkpoint.pkl"), "rb") as f:
+            payloads.append(pickle.load(f))
+    stacked = [np.stack(leaves) for leaves in zip(*[p["state"] for p in payloads])]
+    state = jax.tree.unflatten(jax.tree.structure(template), stacked)
+    return jax.tree.map(jnp.asarray, state), first
+
+
+def check_resume_args(args: Args, saved: dict) -> None:
+    diff = [f"{_flag(k)} (checkpoint {saved[k]!r}, now {getattr(args, k)!r})"
+            for k in saved if k not in RESUMABLE_CHANGES and saved[k] != getattr(args, k)]
+    if diff:
+        raise ValueError("--resume needs the checkpoint's arguments; these differ: " + ", ".join(diff))
+
+
+# ---------------------------------------------------------------------------------------------------
+# The Python loop: logging, evaluation, checkpoints, the non-finite stop.
+# ---------------------------------------------------------------------------------------------------
+
+def _fmt(value) -> str:
+    value = float(value)
+    return "" if not math.isfinite(value) else repr(value)
+
+
+def _nanmean(x) -> float:
+    x = np.asarray(x, np.float64)
+    return float(np.mean(x[np.isfinite(x)])) if np.isfinite(x).any() else float("nan")
+
+
+@functools.cache
+def batched(fns: TrainFns):
+    """init, chunk and evaluate over a leading seed axis, jitted (cached per make_train result)."""
+    donate = () if jax.default_backend() == "cpu" else (0,)  # donation saves the state's copy on GPU
+    init_one = jax.jit(fns.init)
+
+    def init(keys):  # seed by seed, not vmapped: see init_params
+        return jax.tree.map(lambda *x: jnp.stack(x), *[init_one(k) for k in keys])
+
+    return init, jax.jit(over_seeds(fns.chunk), donate_argnums=donate), jax.jit(over_seeds(fns.evaluate))
+
+
+def over_seeds(f):
+    """jax.vmap over the leading seed axis; with one seed, index it away instead. MJX's Warp backend
+    batches exactly one axis (the envs), so Warp runs one seed per process."""
+    def g(*args):
+        if jax.tree.leaves(args)[0].shape[0] == 1:
+            return jax.tree.map(lambda x: x[None], f(*jax.tree.map(lambda x: x[0], args)))
+        return jax.vmap(f)(*args)
+    return g
+
+
+def run(args: Args, env, eval_env=None, fns: TrainFns | None = None) -> int:
+    """Train args.num_seeds seeds; returns the process exit code (1 after a non-finite update).
+
+    `fns` may pass a make_train result to reuse its compiled code (tests); it must come from the same
+    env and args up to the loop-level fields (total_timesteps, eval/checkpoint cadence, resume)."""
+    validate_args(args)
+    fns = make_train(args, env, eval_env) if fns is None else fns
+    seeds = np.arange(args.seed, args.seed + args.num_seeds)
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds))
+    init, chunk, evaluate = batched(fns)
+
+    if args.resume:
+        with open(args.resume, "rb") as f:
+            check_resume_args(args, pickle.load(f)["args"])
+        state, saved = load_checkpoints(args.resume, jax.eval_shape(jax.vmap(fns.init), keys))
+        run_names, global_step = saved["run_names"], saved["global_step"]
+        print(f"resumed {', '.join(run_names)} at global step {global_step:,}")
+    else:
+        stamp = int(time.time())
+        run_names = [f"{args.exp_name}__{s}__{stamp}" for s in seeds]
+        state = init(keys)
+        global_step = 0
+    runs_root = os.path.dirname(os.path.dirname(os.path.abspath(args.resume))) if args.resume else "runs"
+    run_dirs = [os.path.join(runs_root, name) for name in run_names]
+    for d in run_dirs:
+        os.makedirs(d, exist_ok=True)
+    params = jax.tree.map(lambda x: x[0], state.learner.params)
+    print("parameters: " + ", ".join(f"{name} {simba.num_params(p):,}" for name, p in params.items())
+          + f" (total {simba.num_params(params):,})")
+    if global_step >= args.total_timesteps:
+        print(f"nothing to do: the checkpoint is at {global_step:,} >= --total-timesteps {args.total_timesteps:,}")
+        return 0
+
+    csv_paths = [os.path.join(d, "metrics.csv") for d in run_dirs]
+    ckpt_paths = [os.path.join(d, "checkpoint.pkl") for d in run_dirs]
+    fieldnames = None
+    if args.resume and os.path.exists(csv_paths[0]):
+        with open(csv_paths[0], newline="") as f:
+            fieldnames = next(csv.reader(f), None)
+    next_eval = (global_step // args.eval_every + 1) * args.eval_every
+    next_ckpt = (global_step // args.checkpoint_every + 1) * args.checkpoint_every
+    last_good = ckpt_paths[0] if args.resume else None
+    eval_metrics = {k: np.full(args.num_seeds, np.nan) for k in EVAL_KEYS}
+    last_return = np.full(args.num_seeds, np.nan)
+    timed_steps, timed_seconds, compiled = 0, 0.0, False
+    start_step = global_step
+
+    while global_step < args.total_timesteps:
+        t0 = time.time()
+        state, metrics = chunk(state)
+        metrics = jax.device_get(metrics)
+        seconds = time.time() - t0
+        step = int(state.step[0]) * args.num_envs
+        if compiled:  # SPS excludes the first chunk, which includes compilation
+            timed_steps, timed_seconds = timed_steps + step - global_step, timed_seconds + seconds
+        compiled, global_step = True, step
+        sps = timed_steps / timed_seconds if timed_seconds > 0 else float("nan")
+        metrics["charts/SPS"] = np.full(args.num_seeds, sps)
+        error_step = np.asarray(state.error_step)
+        finished = global_step >= args.total_timesteps
+        evaluated = global_step >= next_eval or finished
+        if evaluated:
+            eval_keys = jax.vmap(jax.random.fold_in)(jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds + 10**6)),
+                                                     jnp.full(args.num_seeds, global_step, jnp.uint32))
+            eval_metrics = jax.device_get(evaluate(state, eval_keys))
+            while next_eval <= global_step:
+                next_eval += args.eval_every
+        if fieldnames is None:
+            fieldnames = ["global_step", "wall_time"] + sorted(metrics) + list(EVAL_KEYS)
+        for i, path in enumerate(csv_paths):
+            row = {"global_step": global_step, "wall_time": repr(time.time())}
+            row.update({k: _fmt(v[i]) for k, v in metrics.items()})
+            row.update({k: _fmt(eval_metrics[k][i]) if evaluated else "" for k in EVAL_KEYS})
+            new_file = not os.path.exists(path)
+            with open(path, "a", newline="") as f:
+                writer = csv.DictWriter(f, fieldnames=fieldnames, extrasaction="ignore")
+                if new_file:
+                    writer.writeheader()
+                writer.writerow(row)
+        last_return = np.where(np.isfinite(metrics["charts/episodic_return"]), metrics["charts/episodic_return"],
+                               last_return)
+        eta = (args.total_timesteps - global_step) / sps if sps > 0 else float("nan")
+        print(f"step {global_step:>10,} | {sps:8,.0f} SPS | ETA {eta / 60:6.1f} min | "
+              f"train return {_nanmean(last_return):7.2f} | eval return {_nanmean(eval_metrics[EVAL_KEYS[0]]):7.2f} | "
+              f"success {_nanmean(eval_metrics[EVAL_KEYS[2]]):4.0%}", flush=True)
+
+        if (error_step >= 0).any():
+            errors = jax.device_get(state.error)
+            for i in np.flatnonzero(error_step >= 0):
+                names = [k for k in sorted(errors) if errors[k][i]]
+                print(f"error: non-finite {', '.join(names)} in the update at global step {int(error_step[i]):,} "
+                      f"(seed {seeds[i]}); that update was undone, training stops here without checkpointing. "
+                      f"Last good checkpoint: {last_good or 'none'}", file=sys.stderr, flush=True)
+            return 1
+        if global_step >= next_ckpt or finished:
+            for i, path in enumerate(ckpt_paths):
+                save_checkpoint(path, args, state, i, run_names, global_step)
+            last_good = ckpt_paths[0]
+            while next_ckpt <= global_step:
+                next_ckpt += args.checkpoint_every
+    print(f"done: {global_step - start_step:,} env steps per seed; runs in {', '.join(run_dirs)}")
+    return 0
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    try:
+        validate_args(args)
+    except ValueError as e:
+        sys.exit(f"{os.path.basename(__file__)}: {e}")
+    from g1_window_env import EnvConfig, G1WindowEnv
+
+    env = G1WindowEnv(EnvConfig(impl=args.impl), num_envs=args.num_envs * args.num_seeds)
+    eval_env = G1WindowEnv(EnvConfig(impl=args.impl), num_envs=args.num_eval_envs * args.num_seeds)
+    sys.exit(run(args, env, eval_env))
