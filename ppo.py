@@ -93,7 +93,8 @@ class Args:
     seed: int = 1
     """seed of the first run; --num-seeds K trains seeds seed .. seed+K-1"""
     num_seeds: int = 1
-    """seeds trained at once with jax.vmap (each logs and checkpoints to its own run dir)"""
+    """seeds trained at once with jax.vmap (each logs and checkpoints to its own run dir); more than one
+    needs --impl jax (the Warp backend batches only the env axis)"""
     impl: str = "auto"
     """MJX implementation for g1_window_env.EnvConfig: "auto" (warp on GPU when installed, else jax), "jax", "warp" """
     total_timesteps: int = 50_000_000
@@ -758,4 +759,7 @@ if __name__ == "__main__":
 
     env = G1WindowEnv(EnvConfig(impl=args.impl), num_envs=args.num_envs * args.num_seeds)
     eval_env = G1WindowEnv(EnvConfig(impl=args.impl), num_envs=args.num_eval_envs * args.num_seeds)
+    if env.impl == "warp" and args.num_seeds > 1:  # see over_seeds
+        sys.exit(f"{os.path.basename(__file__)}: --num-seeds > 1 needs --impl jax (MJX's Warp backend batches "
+                 "only the env axis); run one process per seed with Warp")
     sys.exit(run(args, env, eval_env))
