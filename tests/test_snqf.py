@@ -1,0 +1,153 @@
+"""Tests for snqf.py: the diff against flowrl.py is only the algorithmic change, the SNQF weights and loss,
+argument checks, and learning on the toy bandit through the real Python loop (CSV and checkpoint)."""
+
+import csv
+import difflib
+import math
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests"))
+
+import snqf  # noqa: E402
+import simba  # noqa: E402
+from toy_env import ToyBandit  # noqa: E402
+
+# `diff flowrl.py snqf.py` may change at most this many lines ('<' plus '>'). The algorithmic change
+# touches, on the FlowRL side: the method's description in the header (~25 lines), 5 Args fields (10),
+# their checks (5), the Q_beta*/V_beta* networks (4), the Q_beta*/V/expectile/gap-weight losses (~30)
+# and their 7 lines in `update`; on the SNQF side the same places, shorter (~45). That was 122 lines
+# when this was written; the bound leaves room for small wording edits, while any drift of the shared
+# ~650 lines (buffer, guards, chunk, evaluation, checkpoints, the Python loop) fails it, as does the
+# section check below.
+MAX_CHANGED_LINES = 140
+
+
+def changed_lines(a: Path, b: Path) -> list:
+    if shutil.which("diff"):
+        out = subprocess.run(["diff", str(a), str(b)], capture_output=True, text=True).stdout
+        return [line for line in out.splitlines() if line[:1] in "<>"]
+    diff = difflib.ndiff(a.read_text().splitlines(), b.read_text().splitlines())
+    return [line for line in diff if line[:1] in "-+"]
+
+
+def test_diff_against_flowrl_is_only_the_algorithm():
+    lines = changed_lines(ROOT / "flowrl.py", ROOT / "snqf.py")
+    print(f"diff flowrl.py snqf.py: {len(lines)} changed lines")
+    assert len(lines) <= MAX_CHANGED_LINES, "\n".join(lines)
+    # Everything from the replay buffer to the end, bar the update's Q_beta*/V block and the actor_loss
+    # call's arguments, is byte-identical.
+    flowrl, ours = (ROOT / "flowrl.py").read_text(), (ROOT / "snqf.py").read_text()
+    for start, end in [("# Replay buffer", "def update("), ('        learner = adam_step(tx, learner, "actor"', "\nif __name__")]:
+        section = lambda text: text[text.index(start):text.index(end, text.index(start))]
+        assert section(flowrl) == section(ours), start
+    assert flowrl[flowrl.index("\nif __name__"):] == ours[ours.index("\nif __name__"):]
+
+
+def test_weights_are_a_softmax_with_mean_one():
+    q = np.array([0.0, 1.0, 2.0, 5.0], np.float32)
+    for relative, alpha in ((False, 2.0), (True, 0.7)):
+        w = np.asarray(snqf.policy_weights(q, alpha, relative))
+        scale = alpha * (q.std() + 1e-6) if relative else alpha
+        expected = len(q) * np.exp(q / scale) / np.exp(q / scale).sum()
+        np.testing.assert_allclose(w, expected, rtol=1e-5)
+        np.testing.assert_allclose(w.mean(), 1.0, rtol=1e-6)
+    # Relative alpha: invariant to rescaling Q as well as to shifting it.
+    np.testing.assert_allclose(snqf.policy_weights(10 * q, 1.0, True), snqf.policy_weights(q, 1.0, True), rtol=1e-4)
+    # Equal Q: uniform weights, no division by a zero std.
+    np.testing.assert_allclose(snqf.policy_weights(np.full(5, 3.0, np.float32), 1.0, True), np.ones(5), rtol=1e-6)
+
+
+def test_snqf_actor_loss_matches_numpy():
+    args = snqf.Args(hidden=16, expansion=2)
+    params = snqf.init_params(jax.random.PRNGKey(0), args, 4, 2)
+    assert sorted(params) == ["actor", "critic"] and snqf.TARGET_NETWORKS == ("critic",)
+    rng = np.random.default_rng(1)
+    f32 = lambda x: np.asarray(x, np.float32)
+    obs, action = f32(rng.standard_normal((8, 4))), f32(rng.uniform(-0.99, 0.99, (8, 2)))
+    a0_pi, a0_cfm = f32(np.clip(rng.standard_normal((8, 2)), -1, 1)), f32(np.clip(rng.standard_normal((8, 2)), -1, 1))
+    t = f32(rng.uniform(0, 1, 8))
+    end = snqf.cfm_endpoint(action, "pretanh", 1e-6)
+    loss, aux = snqf.actor_loss(params["actor"], params["critic"], obs, action, end, a0_pi, a0_cfm, t,
+                                0.1, 1.0, True, 1)
+
+    def q_np(a):
+        return np.asarray(simba.apply_ensemble(params["critic"], np.concatenate([obs, a], -1)))[..., 0].min(0)
+
+    def v_np(a, tt):
+        return np.asarray(simba.apply(params["actor"], np.concatenate([obs, a, tt[:, None]], -1)))
+
+    half = np.full(8, 0.5, np.float32)
+    a_pi = np.tanh(a0_pi + v_np(a0_pi + 0.5 * v_np(a0_pi, 0 * half), half))
+    q_bar = q_np(action)
+    z = q_bar / (q_bar.std() + 1e-6)
+    w = 8 * np.exp(z - z.max()) / np.exp(z - z.max()).sum()
+    a = np.arctanh(np.clip(action, -1 + 1e-6, 1 - 1e-6))
+    a_t = t[:, None] * a + (1 - t[:, None]) * a0_cfm
+    cfm = np.sum((v_np(a_t, t) - (a - a0_cfm)) ** 2, -1)
+    np.testing.assert_allclose(loss, -q_np(a_pi).mean() + 0.1 * np.mean(w * cfm), rtol=1e-5)
+    np.testing.assert_allclose(aux["weights"], w, rtol=1e-4)
+
+
+@pytest.mark.parametrize("overrides, flag", [
+    (dict(alpha=0.0), "--alpha"), (dict(alpha=float("inf")), "--alpha"), (dict(lam=-1.0), "--lam"),
+    (dict(batch_size=2_000_000), "--batch-size"), (dict(num_envs=0), "--num-envs"),
+    (dict(learning_starts=10), "--learning-starts"),
+])
+def test_validate_args_rejects(overrides, flag):
+    with pytest.raises(ValueError, match=flag):
+        snqf.validate_args(snqf.Args(**overrides))
+
+
+def test_validate_defaults_and_cli():
+    snqf.validate_args(snqf.Args())
+    snqf.validate_args(snqf.Args(num_envs=1, updates_per_step=1, batch_size=256))
+    assert not hasattr(snqf.Args(), "expectile")
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    out = subprocess.run([sys.executable, str(ROOT / "snqf.py"), "--alpha", "-1"], capture_output=True, text=True,
+                         env=env, timeout=120)
+    assert out.returncode != 0 and "--alpha must be a positive finite number" in out.stderr
+    out = subprocess.run([sys.executable, str(ROOT / "snqf.py"), "--help"], capture_output=True, text=True,
+                         env=env, timeout=120)
+    assert out.returncode == 0 and "--alpha-relative" in out.stdout and "--expectile" not in out.stdout
+
+
+TOY = dict(num_envs=16, updates_per_step=4, batch_size=128, steps_per_chunk=25, buffer_size=20_000,
+           learning_starts=256, total_timesteps=4000, hidden=64, num_eval_envs=8, eval_every=2000,
+           checkpoint_every=2000, gamma=0.5, learning_rate=1e-3)
+
+
+def test_snqf_learns_toy_bandit(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    args = snqf.Args(**TOY)
+    env = ToyBandit()
+    fns = snqf.make_train(args, env)
+    assert snqf.run(args, env, env, fns) == 0
+    (run_dir,) = (tmp_path / "runs").iterdir()
+    with open(run_dir / "metrics.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert "losses/qbeta_loss" not in rows[0] and "weights/ess" in rows[0]
+    for r in rows:
+        for k, v in r.items():
+            if v != "":
+                assert math.isfinite(float(v)), (k, v)
+    np.testing.assert_allclose(float(rows[-1]["weights/mean"]), 1.0, rtol=1e-4)  # self-normalised
+    template = jax.eval_shape(jax.vmap(fns.init), jax.random.PRNGKey(0)[None])
+    state = snqf.load_checkpoints(str(run_dir / "checkpoint.pkl"), template)[0]
+    actor = jax.tree.map(lambda x: x[0], state.learner.params["actor"])
+    obs_norm = jax.tree.map(lambda x: x[0], state.obs_norm)
+    obs = jax.random.uniform(jax.random.PRNGKey(42), (2000, 3), minval=-1.0, maxval=1.0)
+    action = snqf.flow_action(actor, simba.rsnorm_apply(obs_norm, obs), jnp.zeros((2000, 2)), 1)
+    mse = float(jnp.mean(jnp.sum((action - ToyBandit.optimal_action(obs)) ** 2, -1)))
+    print(f"SNQF toy deterministic-action MSE {mse:.4f} (random policy 0.833)")
+    assert mse < 0.05, mse
