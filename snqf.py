@@ -419,10 +419,10 @@ class TrainState(NamedTuple):
 
 class TrainFns(NamedTuple):
     init: Callable      # key -> TrainState
-    warmup: Callable    # TrainState -> TrainState: the first warmup_chunks chunks (random actions up to learning_starts)
+    warmup: Callable    # TrainState -> TrainState: the first warmup_chunks chunks (random actions, then learning)
     chunk: Callable     # TrainState -> (TrainState, metrics)
     evaluate: Callable  # (TrainState, key) -> metrics
-    train: Callable     # key -> (TrainState, metrics of the chunks after warmup, and the final evaluation)
+    train: Callable     # key -> (TrainState, metrics of every chunk (warm-up included) and the final evaluation)
     num_chunks: int     # chunks to reach total_timesteps, warmup included
     warmup_chunks: int  # chunks until learning has started
     warmup_steps: int   # batched env steps with random actions
@@ -582,9 +582,9 @@ def make_train(args: Args, env, eval_env=None) -> TrainFns:
         return jax.lax.scan(lambda s, _: (chunk(s)[0], None), state, None, length=warmup_chunks)[0]
 
     def train(key: jax.Array):
+        """init, then num_chunks chunks (the first warmup_chunks of them are the warm-up), then evaluate."""
         k_init, k_eval = jax.random.split(key)
-        state = warmup(init(k_init))
-        state, metrics = jax.lax.scan(lambda s, _: chunk(s), state, None, length=num_chunks - warmup_chunks)
+        state, metrics = jax.lax.scan(lambda s, _: chunk(s), init(k_init), None, length=num_chunks)
         return state, {**metrics, **evaluate(state, k_eval)}
 
     return TrainFns(init, warmup, chunk, evaluate, train, num_chunks, warmup_chunks, warmup_steps)
@@ -680,7 +680,8 @@ def over_seeds(f):
 
 
 def run(args: Args, env, eval_env=None, fns: TrainFns | None = None) -> int:
-    """Train args.num_seeds seeds; returns the process exit code (1 after a non-finite update).
+    """Train args.num_seeds seeds; returns the process exit code (1 after a non-finite update). charts/SPS
+    counts env steps per second of chunk time only (no evaluation or checkpoints), from the second chunk on.
 
     `fns` may pass a make_train result to reuse its compiled code (tests); it must come from the same
     env and args up to the loop-level fields (total_timesteps, eval/checkpoint cadence, resume)."""

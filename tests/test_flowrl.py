@@ -155,7 +155,8 @@ def test_value_loss_matches_numpy(nets):
     params, target, b = nets
     for tau in (0.9, 0.5, 0.1):
         loss = flowrl.value_loss(params["value"], target["qbeta"], b["obs"], b["action"], tau)
-        u = q_np(target["qbeta"], b["obs"], b["action"]).min(0) - np.asarray(simba.apply(params["value"], b["obs"]))[:, 0]
+        v = np.asarray(simba.apply(params["value"], b["obs"]))[:, 0]
+        u = q_np(target["qbeta"], b["obs"], b["action"]).min(0) - v
         np.testing.assert_allclose(loss, np.mean(np.abs(tau - (u < 0)) * u ** 2), rtol=1e-5)
 
 
@@ -422,11 +423,12 @@ def test_vmap_train_two_seeds():
     fns = flowrl.make_train(args, ToyBandit())
     assert fns.warmup_steps == 4 and fns.num_chunks == 6 and fns.warmup_chunks == 2
     state, metrics = jax.jit(jax.vmap(fns.train))(jax.random.split(jax.random.PRNGKey(0), 2))
-    assert metrics["losses/qf_loss"].shape == (2, 4) and metrics["eval/episodic_return"].shape == (2,)
+    assert metrics["losses/qf_loss"].shape == (2, 6) and metrics["eval/episodic_return"].shape == (2,)
+    assert np.all(np.isnan(metrics["losses/qf_loss"][:, 0])) and np.all(np.isfinite(metrics["losses/qf_loss"][:, 1:]))
     assert np.all(np.asarray(state.step) == 12)
     actor = state.learner.params["actor"]["head"]["w"]
     assert not np.allclose(actor[0], actor[1])  # the seeds differ
-    assert np.all(np.isfinite(metrics["losses/actor_loss"])) and np.all(np.asarray(state.error_step) == -1)
+    assert np.all(np.isfinite(metrics["losses/actor_loss"][:, 2:])) and np.all(np.asarray(state.error_step) == -1)
 
 
 # ------------------------------------------------------------------------------------ the real script on G1

@@ -26,7 +26,7 @@ from toy_env import ToyBandit  # noqa: E402
 # `diff flowrl.py snqf.py` may change at most this many lines ('<' plus '>'). The algorithmic change
 # touches, on the FlowRL side: the method's description in the header (~25 lines), 5 Args fields (10),
 # their checks (5), the Q_beta*/V_beta* networks (4), the Q_beta*/V/expectile/gap-weight losses (~30)
-# and their 7 lines in `update`; on the SNQF side the same places, shorter (~45). That was 122 lines
+# and their 7 lines in `update`; on the SNQF side the same places, shorter (~45). That was 123 lines
 # when this was written; the bound leaves room for small wording edits, while any drift of the shared
 # ~650 lines (buffer, guards, chunk, evaluation, checkpoints, the Python loop) fails it, as does the
 # section check below.
@@ -48,7 +48,8 @@ def test_diff_against_flowrl_is_only_the_algorithm():
     # Everything from the replay buffer to the end, bar the update's Q_beta*/V block and the actor_loss
     # call's arguments, is byte-identical.
     flowrl, ours = (ROOT / "flowrl.py").read_text(), (ROOT / "snqf.py").read_text()
-    for start, end in [("# Replay buffer", "def update("), ('        learner = adam_step(tx, learner, "actor"', "\nif __name__")]:
+    sections = [("# Replay buffer", "def update("), ('        learner = adam_step(tx, learner, "actor"', "\nif __name__")]
+    for start, end in sections:
         section = lambda text: text[text.index(start):text.index(end, text.index(start))]
         assert section(flowrl) == section(ours), start
     assert flowrl[flowrl.index("\nif __name__"):] == ours[ours.index("\nif __name__"):]
