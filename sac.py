@@ -1,0 +1,786 @@
+"""SAC on HumanoidBench's g1-window-v0 (MuJoCo MJX): one self-contained, fully jitted script.
+
+Haarnoja et al. 2018, "Soft Actor-Critic: Off-Policy Maximum Entropy Deep Reinforcement Learning with a
+Stochastic Actor", arXiv 1801.01290; automatic temperature: Haarnoja et al. 2018b, "Soft Actor-Critic
+Algorithms and Applications", arXiv 1812.05905. The baseline of the source study (SPEC section 5).
+
+Policy: a tanh-squashed Gaussian. The actor (SimBa, 2 blocks, input s) outputs mean mu and o; CleanRL's
+bound log_std = lo + (hi - lo) (tanh(o) + 1) / 2 keeps log_std in [lo, hi] = [-5, 2]. Sampling is
+reparameterised: u = mu + exp(log_std) eps, eps ~ N(0, I), a = tanh(u), and (change of variables)
+    log pi(a|s) = sum_j [ log N(u_j; mu_j, exp(log_std_j)^2) - log(1 - tanh(u_j)^2) ],
+    log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u))            (exact, finite for any u).
+Critic (twin Q, target Q'):   y = r + gamma (1 - terminated) (min_i Q'_i(s', a') - alpha log pi(a'|s')),
+                              a' ~ pi(s');  sum_i MSE(Q_i, y)                                     (2018b Eq. 5)
+Actor:                        mean(alpha log pi(a|s) - min_i Q_i(s, a)), a ~ pi(s) reparameterised  (2018b Eq. 7)
+Temperature:                  mean(-alpha (log pi(a|s) + H_target)), alpha = exp(log_alpha),
+                              H_target = -action_dim (37 on g1-window-v0), log pi gradient-stopped (2018b Eq. 18)
+Three parameter sets: actor, twin critic (+ its target), log_alpha.
+
+How this differs from flowrl.py (everything else is the same code):
+  * Gaussian policy in place of the flow: no velocity field, flow steps or CFM term, no Q_beta* / V_beta*;
+    the entropy term enters the critic target and the actor loss, and alpha is learnt.
+  * Targets: the same `target_update_rate` flag with the same convention (target <- (1 - rate) target
+    + rate online, applied with each policy update), but SAC's standard values: rate 0.005 (= tau of
+    Haarnoja et al., CleanRL, jaxrl) and --policy-frequency 1, so actor, temperature and targets update
+    after every critic update as in Haarnoja et al. FlowRL's 0.95 comes from its own reference code and
+    would make the target nearly the online critic; `--target-update-rate 0.95 --policy-frequency 2`
+    reproduces flowrl.py's schedule. (CleanRL's delayed variant: --policy-frequency 2, which there also
+    takes 2 actor steps per delay; here it takes one.)
+  * Exploration samples from pi (no added noise); evaluation is deterministic, a = tanh(mu) (the sampling
+    path with eps = 0), as flowrl.py's a^0 = 0; --no-eval-deterministic samples.
+  * The temperature loss reuses log pi of the actor step's sample (taken before the actor's optimiser
+    step, as softlearning); CleanRL re-samples after it. One Adam learning rate (3e-4) for every
+    parameter set, as Haarnoja et al.; CleanRL uses 1e-3 for the critic and alpha.
+
+Shared implementation choices (identical in flowrl.py):
+  * Bootstrapping stops only at termination; time-limit truncations bootstrap from final_obs.
+  * Observations are stored raw and normalised at use with RSNorm (SimBa), which is updated with
+    every collected batch (skipped for a batch holding a non-finite observation).
+  * One iteration = one batched step of `num_envs` envs + buffer write + `updates_per_step` updates;
+    `chunk` is one jitted lax.scan over `steps_per_chunk` iterations, `train` composes init, warmup,
+    chunks and evaluate in pure JAX (jax.vmap(train) trains seeds in parallel; so does --num-seeds).
+    Warm-up lives inside `chunk`: the first learning_starts env steps act uniformly at random and their
+    updates are discarded, so a single compiled program steps the training envs (MJX compiles slowly).
+    The delayed-update schedule is read off the scan indices, not the state, so lax.cond stays a real
+    branch under vmap; hence steps_per_chunk * updates_per_step must be a multiple of policy_frequency.
+  * Non-finite guards: transitions with a non-finite obs/action/reward/next_obs are not written (they go
+    to a scratch row) and are counted; an update that yields a non-finite loss or parameter is undone,
+    its step and quantity recorded, and the Python loop stops (exit code 1) without checkpointing.
+"""
+
+import csv
+import dataclasses
+import functools
+import math
+import os
+import pickle
+import sys
+import time
+from dataclasses import dataclass
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import tyro
+
+import simba
+from g1_window_env import SUCCESS_RETURN
+
+
+@dataclass
+class Args:
+    exp_name: str = os.path.splitext(os.path.basename(__file__))[0]
+    """experiment name; each seed logs to runs/<exp_name>__<seed>__<unix time>/"""
+    seed: int = 1
+    """seed of the first run; --num-seeds K trains seeds seed .. seed+K-1"""
+    num_seeds: int = 1
+    """seeds trained at once with jax.vmap (each logs and checkpoints to its own run dir)"""
+    impl: str = "auto"
+    """MJX implementation for g1_window_env.EnvConfig: "auto" (warp on GPU when installed, else jax), "jax", "warp" """
+    total_timesteps: int = 2_000_000
+    """env steps per seed, random warm-up included (the last chunk may overshoot by less than one chunk)"""
+    num_envs: int = 128
+    """parallel training envs per seed. Standard single-env SAC (one env, 1 update per env step, batch 256,
+    as Haarnoja et al. and CleanRL): --num-envs 1 --updates-per-step 1 --batch-size 256"""
+    updates_per_step: int = 16
+    """gradient updates per batched env step; the update-to-data ratio is updates_per_step / num_envs
+    (reference: 1 / 1). Defaults give each transition 16 * 1024 / 128 = 128 sampled uses (reference: 256)"""
+    batch_size: int = 1024
+    """minibatch size of every update (reference: 256)"""
+    steps_per_chunk: int = 50
+    """batched env steps per jitted chunk (one lax.scan); one CSV row and progress line per chunk"""
+    buffer_size: int = 1_000_000
+    """replay capacity per seed (circular, on device)"""
+    learning_starts: int = 5000
+    """env steps of uniform-random actions before learning starts (rounded up to whole batched steps)"""
+    learning_rate: float = 3e-4
+    """Adam learning rate of every network"""
+    gamma: float = 0.99
+    """discount factor"""
+    policy_frequency: int = 1
+    """critic updates per actor update; the temperature and target networks are updated together with
+    the actor (Haarnoja et al.: 1; CleanRL's delayed variant: 2)"""
+    target_update_rate: float = 0.005
+    """Polyak factor, flowrl.py's convention: target <- (1 - rate) target + rate online, once per actor
+    update; the default is SAC's standard tau = 0.005 (flowrl.py: 0.95 every 2 critic updates)"""
+    network: str = "simba"
+    """network family: "simba" (residual SimBa blocks, SPEC section 4) or "plain" (the original FlowRL MLPs)"""
+    hidden: int = 512
+    """hidden width of every network"""
+    expansion: int = 4
+    """SimBa block's inner expansion factor (inner width = expansion * hidden)"""
+    critic_blocks: int = 3
+    """SimBa blocks of each critic network"""
+    actor_blocks: int = 2
+    """SimBa blocks of the actor (outputs the Gaussian's mean and log_std)"""
+    log_std_min: float = -5.0
+    """lower bound of the pre-tanh Gaussian's log standard deviation (CleanRL)"""
+    log_std_max: float = 2.0
+    """upper bound of the pre-tanh Gaussian's log standard deviation (CleanRL)"""
+    init_alpha: float = 1.0
+    """initial entropy temperature alpha (log_alpha = 0 as Haarnoja et al. and CleanRL)"""
+    autotune: bool = True
+    """learn alpha towards the target entropy (Haarnoja et al. 2018b); --no-autotune keeps alpha = init_alpha"""
+    target_entropy: float | None = None
+    """target entropy of the temperature loss; None means -action_dim (-37 on g1-window-v0)"""
+    obs_clip: float = 10.0
+    """RSNorm-normalised observations are clipped to +-obs_clip"""
+    num_eval_envs: int = 16
+    """parallel evaluation episodes per seed (only each env's first episode counts)"""
+    eval_every: int = 100_000
+    """evaluate every this many env steps, and at the end"""
+    eval_max_steps: int = 0
+    """evaluation horizon in env steps; 0 means the env's episode length (1000 for g1-window-v0)"""
+    eval_deterministic: bool = True
+    """evaluate with the deterministic action tanh(mean); otherwise sample from the policy like training"""
+    checkpoint_every: int = 100_000
+    """write runs/<run_name>/checkpoint.pkl every this many env steps, and at the end"""
+    save_buffer: bool = True
+    """include the replay buffer in checkpoints (about 1 GB per seed at the defaults); without it a
+    resumed run refills the buffer with learning_starts random-action steps, which count as env steps"""
+    resume: str | None = None
+    """path of a checkpoint.pkl to continue from (same args; total_timesteps, eval_every,
+    checkpoint_every and save_buffer may change); appends to the same metrics.csv"""
+
+
+# Fields a resumed run may change; every other field must match the checkpoint's.
+RESUMABLE_CHANGES = ("total_timesteps", "eval_every", "checkpoint_every", "save_buffer", "resume")
+NETWORKS = {"simba": ("simba", "simba"), "plain": ("plain_critic", "plain_actor")}  # (critic kind, actor kind)
+EVAL_KEYS = ("eval/episodic_return", "eval/episodic_length", "eval/success_rate")
+
+
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def validate_args(args: Args) -> None:
+    """Raise ValueError naming the offending flag, before any env is built or anything compiled."""
+
+    def need(ok, message):
+        if not ok:
+            raise ValueError(message)
+
+    positive = ["num_seeds", "total_timesteps", "num_envs", "updates_per_step", "batch_size", "steps_per_chunk",
+                "buffer_size", "policy_frequency", "hidden", "expansion", "critic_blocks", "actor_blocks",
+                "num_eval_envs", "eval_every", "checkpoint_every"]
+    for name in positive:
+        value = getattr(args, name)
+        need(isinstance(value, int) and value > 0, f"{_flag(name)} must be a positive integer, got {value!r}")
+    for name in ["learning_starts", "eval_max_steps"]:
+        need(getattr(args, name) >= 0, f"{_flag(name)} must be >= 0, got {getattr(args, name)!r}")
+    need(math.isfinite(args.learning_rate) and args.learning_rate > 0,
+         f"--learning-rate must be a positive finite number, got {args.learning_rate!r}")
+    need(0.0 <= args.gamma <= 1.0, f"--gamma must lie in [0, 1], got {args.gamma!r}")
+    need(0.0 < args.target_update_rate <= 1.0,
+         f"--target-update-rate must lie in (0, 1], got {args.target_update_rate!r}")
+    need(args.network in NETWORKS, f"--network must be one of {sorted(NETWORKS)}, got {args.network!r}")
+    need(args.obs_clip > 0, f"--obs-clip must be positive, got {args.obs_clip!r}")
+    need(args.batch_size <= args.buffer_size,
+         f"--batch-size ({args.batch_size}) exceeds --buffer-size ({args.buffer_size}): lower --batch-size "
+         "or raise --buffer-size")
+    need(args.num_envs <= args.buffer_size,
+         f"--num-envs ({args.num_envs}) exceeds --buffer-size ({args.buffer_size}): one batched step must fit")
+    need(args.learning_starts >= args.batch_size,
+         f"--learning-starts ({args.learning_starts}) is smaller than --batch-size ({args.batch_size}): the first "
+         "update would sample a batch from fewer transitions; raise --learning-starts or lower --batch-size")
+    need(args.total_timesteps >= args.learning_starts,
+         f"--total-timesteps ({args.total_timesteps}) is smaller than --learning-starts ({args.learning_starts}): "
+         "raise --total-timesteps or lower --learning-starts")
+    need((args.steps_per_chunk * args.updates_per_step) % args.policy_frequency == 0,
+         f"--steps-per-chunk * --updates-per-step ({args.steps_per_chunk} * {args.updates_per_step}) must be a "
+         f"multiple of --policy-frequency ({args.policy_frequency}): change --steps-per-chunk")
+    # SAC's own hyperparameters
+    need(math.isfinite(args.log_std_min) and math.isfinite(args.log_std_max) and args.log_std_min < args.log_std_max,
+         f"--log-std-min ({args.log_std_min}) and --log-std-max ({args.log_std_max}) need finite min < max")
+    need(math.isfinite(args.init_alpha) and args.init_alpha > 0,
+         f"--init-alpha must be a positive finite number, got {args.init_alpha!r}")
+    need(args.target_entropy is None or math.isfinite(args.target_entropy),
+         f"--target-entropy must be a finite number (or None for -action_dim), got {args.target_entropy!r}")
+
+
+# ---------------------------------------------------------------------------------------------------
+# Networks. Twin critics are one stacked parameter tree (simba.init_ensemble) evaluated under vmap.
+# ---------------------------------------------------------------------------------------------------
+
+def init_twins(key: jax.Array, *args, **kwargs) -> dict:
+    """simba.init_ensemble(key, 2, ...), built member by member (same values, by its contract). jax 0.10's CPU
+    backend can deadlock on machines with few cores when one jitted program runs several batched (vmapped) QRs,
+    which the orthogonal initialiser uses. For the same reason vmapped `init` builds seeds' networks one after
+    another (custom_vmap + lax.map) and `run` initialises seeds one at a time."""
+    members = [simba.init(k, *args, **kwargs) for k in jax.random.split(key, 2)]
+    return jax.tree.map(lambda *m: jnp.stack(m), *members)
+
+
+def init_params(key: jax.Array, args: Args, obs_size: int, action_size: int) -> dict:
+    """SAC's parameters: the Gaussian actor (mean and log_std heads), twin critic Q and log_alpha."""
+    critic_kind, actor_kind = NETWORKS[args.network]
+    k_actor, k_critic = jax.random.split(key)
+    net = dict(hidden=args.hidden, expansion=args.expansion)
+    critic = init_twins(k_critic, obs_size + action_size, 1, num_blocks=args.critic_blocks, kind=critic_kind, **net)
+    return {
+        "actor": simba.init(k_actor, obs_size, 2 * action_size, num_blocks=args.actor_blocks,
+                            kind=actor_kind, **net),
+        "critic": critic,
+        "alpha": {"log_alpha": jnp.full((), math.log(args.init_alpha), jnp.float32)},
+    }
+
+
+TARGET_NETWORKS = ("critic",)
+
+
+def q_values(critic_params: dict, obs: jax.Array, action: jax.Array) -> jax.Array:
+    """Twin values Q_i(s, a): (2, B)."""
+    return simba.apply_ensemble(critic_params, jnp.concatenate([obs, action], -1))[..., 0]
+
+
+def gaussian_params(actor_params: dict, obs, log_std_bounds: tuple, apply_fn: Callable = simba.apply):
+    """Mean and log_std of the pre-tanh Gaussian; log_std = lo + (hi - lo) (tanh(o) + 1) / 2 (CleanRL)."""
+    mean, o = jnp.split(apply_fn(actor_params, obs), 2, axis=-1)
+    lo, hi = log_std_bounds
+    return mean, lo + 0.5 * (hi - lo) * (jnp.tanh(o) + 1.0)
+
+
+def tanh_gaussian_log_prob(mean: jax.Array, log_std: jax.Array, u: jax.Array) -> jax.Array:
+    """log pi(tanh(u)) for a pre-tanh sample u of N(mean, exp(log_std)^2), summed over the last axis:
+    Gaussian log-density minus sum log(1 - tanh(u)^2), the latter as 2 (log 2 - u - softplus(-2u))."""
+    z = (u - mean) * jnp.exp(-log_std)
+    log_normal = -0.5 * jnp.square(z) - log_std - 0.5 * math.log(2.0 * math.pi)
+    log_det = 2.0 * (math.log(2.0) - u - jax.nn.softplus(-2.0 * u))
+    return jnp.sum(log_normal - log_det, -1)
+
+
+def sample_action(actor_params: dict, obs, noise, log_std_bounds: tuple, apply_fn: Callable = simba.apply):
+    """Reparameterised a = tanh(mean + exp(log_std) noise), noise ~ N(0, I), and log pi(a|s): ((..., A), (...,)).
+
+    noise = 0 gives the deterministic action tanh(mean)."""
+    mean, log_std = gaussian_params(actor_params, obs, log_std_bounds, apply_fn)
+    u = mean + jnp.exp(log_std) * noise
+    return jnp.tanh(u), tanh_gaussian_log_prob(mean, log_std, u)
+
+
+def critic_loss(critic_params, target_critic_params, actor_params, alpha, obs, action, reward, next_obs, terminated,
+                next_noise, gamma: float, log_std_bounds: tuple):
+    """sum_i mean (Q_i(s, a) - y)^2, y = r + gamma (1 - terminated) (min_i Q'_i(s', a') - alpha log pi(a'|s')),
+    a' ~ pi(s') drawn with `next_noise`."""
+    next_action, next_log_pi = sample_action(actor_params, next_obs, next_noise, log_std_bounds)
+    next_q = jnp.min(q_values(target_critic_params, next_obs, next_action), 0) - alpha * next_log_pi
+    target_q = jax.lax.stop_gradient(reward + gamma * (1.0 - terminated) * next_q)
+    q = q_values(critic_params, obs, action)
+    return jnp.sum(jnp.mean(jnp.square(q - target_q), -1)), jnp.mean(q)
+
+
+def actor_loss(actor_params, critic_params, alpha, obs, noise, log_std_bounds: tuple):
+    """mean(alpha log pi(a|s) - min_i Q_i(s, a)), a ~ pi(s) reparameterised with `noise`; aux: log pi (B,)."""
+    action, log_pi = sample_action(actor_params, obs, noise, log_std_bounds)
+    q_pi = jnp.min(q_values(critic_params, obs, action), 0)
+    return jnp.mean(alpha * log_pi - q_pi), log_pi
+
+
+def alpha_loss(alpha_params, log_pi, target_entropy: float):
+    """mean(-alpha (log pi + target_entropy)), alpha = exp(log_alpha), log pi gradient-stopped (2018b Eq. 18)."""
+    alpha = jnp.exp(alpha_params["log_alpha"])
+    return jnp.mean(-alpha * (jax.lax.stop_gradient(log_pi) + target_entropy))
+
+
+# ---------------------------------------------------------------------------------------------------
+# Replay buffer (on device, circular, per seed). Row `capacity` is a scratch row for rejected writes.
+# ---------------------------------------------------------------------------------------------------
+
+class Buffer(NamedTuple):
+    obs: jax.Array         # (capacity + 1, obs_size) raw observations
+    action: jax.Array      # (capacity + 1, action_size) squashed actions in [-1, 1]
+    reward: jax.Array      # (capacity + 1,)
+    next_obs: jax.Array    # (capacity + 1, obs_size) raw final_obs
+    terminated: jax.Array  # (capacity + 1,)
+    ptr: jax.Array         # () int32 next row to write
+    size: jax.Array        # () int32 rows filled
+
+
+def buffer_init(capacity: int, obs_size: int, action_size: int) -> Buffer:
+    rows = capacity + 1
+    return Buffer(jnp.zeros((rows, obs_size)), jnp.zeros((rows, action_size)), jnp.zeros((rows,)),
+                  jnp.zeros((rows, obs_size)), jnp.zeros((rows,)), jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
+
+
+def buffer_add(buffer: Buffer, obs, action, reward, next_obs, terminated):
+    """Write the finite rows of a batch at ptr.. (wrapping); others go to the scratch row. -> (buffer, n_dropped)."""
+    capacity = buffer.reward.shape[0] - 1
+    valid = (jnp.all(jnp.isfinite(obs), -1) & jnp.all(jnp.isfinite(action), -1) & jnp.isfinite(reward)
+             & jnp.all(jnp.isfinite(next_obs), -1))
+    offset = jnp.cumsum(valid) - 1
+    idx = jnp.where(valid, (buffer.ptr + offset) % capacity, capacity)
+    n_valid = jnp.sum(valid).astype(jnp.int32)
+    new = Buffer(buffer.obs.at[idx].set(obs), buffer.action.at[idx].set(action), buffer.reward.at[idx].set(reward),
+                 buffer.next_obs.at[idx].set(next_obs), buffer.terminated.at[idx].set(terminated),
+                 (buffer.ptr + n_valid) % capacity, jnp.minimum(buffer.size + n_valid, capacity))
+    return new, valid.shape[0] - n_valid
+
+
+def buffer_sample(buffer: Buffer, key: jax.Array, batch_size: int):
+    """Uniform rows among the filled ones: (obs, action, reward, next_obs, terminated)."""
+    idx = jax.random.randint(key, (batch_size,), 0, buffer.size)
+    return buffer.obs[idx], buffer.action[idx], buffer.reward[idx], buffer.next_obs[idx], buffer.terminated[idx]
+
+
+# ---------------------------------------------------------------------------------------------------
+# One gradient update.
+# ---------------------------------------------------------------------------------------------------
+
+class Learner(NamedTuple):
+    params: dict         # name -> parameters
+    target_params: dict  # name -> target parameters (TARGET_NETWORKS)
+    opt_state: dict      # name -> Adam state
+
+
+def adam_step(tx, learner: Learner, name: str, grads) -> Learner:
+    updates, opt = tx.update(grads, learner.opt_state[name], learner.params[name])
+    return learner._replace(params={**learner.params, name: optax.apply_updates(learner.params[name], updates)},
+                            opt_state={**learner.opt_state, name: opt})
+
+
+def update(args: Args, tx, learner: Learner, batch, key: jax.Array, do_policy: jax.Array):
+    """Critic updates every call; actor, temperature and Polyak target updates where do_policy. Obs in `batch`
+    are normalised.
+
+    Returns (learner, metrics, policy_metrics); policy_metrics are zeros where do_policy is False."""
+    obs, action, reward, next_obs, terminated = batch
+    k_next, k_pi = jax.random.split(key)
+    p, tp = learner.params, learner.target_params
+    bounds = (args.log_std_min, args.log_std_max)
+    target_entropy = -action.shape[-1] if args.target_entropy is None else args.target_entropy
+    alpha = jnp.exp(p["alpha"]["log_alpha"])
+    (qf_loss, qf_values), grads = jax.value_and_grad(critic_loss, has_aux=True)(
+        p["critic"], tp["critic"], p["actor"], alpha, obs, action, reward, next_obs, terminated,
+        jax.random.normal(k_next, action.shape), args.gamma, bounds)
+    learner = adam_step(tx, learner, "critic", grads)
+    metrics = {"losses/qf_loss": qf_loss, "losses/qf_values": qf_values}
+
+    def policy_step(learner):
+        p = learner.params
+        (loss, log_pi), grads = jax.value_and_grad(actor_loss, has_aux=True)(
+            p["actor"], p["critic"], alpha, obs, jax.random.normal(k_pi, action.shape), bounds)
+        learner = adam_step(tx, learner, "actor", grads)
+        a_loss, grads = jax.value_and_grad(alpha_loss)(p["alpha"], log_pi, target_entropy)
+        if args.autotune:
+            learner = adam_step(tx, learner, "alpha", grads)
+        rate = args.target_update_rate
+        targets = {name: jax.tree.map(lambda t, o: (1.0 - rate) * t + rate * o, learner.target_params[name],
+                                      learner.params[name]) for name in learner.target_params}
+        return learner._replace(target_params=targets), {
+            "losses/actor_loss": loss, "losses/alpha_loss": a_loss, "losses/alpha": alpha,
+            "losses/entropy": -jnp.mean(log_pi)}
+
+    def skip(learner):
+        shapes = jax.eval_shape(policy_step, learner)[1]
+        return learner, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+
+    learner, policy_metrics = jax.lax.cond(do_policy, policy_step, skip, learner)
+    return learner, metrics, policy_metrics
+
+
+# ---------------------------------------------------------------------------------------------------
+# Training: init, warmup, chunk, evaluate, train.
+# ---------------------------------------------------------------------------------------------------
+
+class TrainState(NamedTuple):
+    learner: Learner
+    obs_norm: simba.RSNormState
+    buffer: Buffer
+    env_state: Any                     # batched EnvState of the training envs
+    key: jax.Array
+    step: jax.Array                    # () int32 batched env steps so far; global step = step * num_envs
+    random_until: jax.Array            # () int32 batched env steps taken with uniform-random actions, no updates
+    nonfinite_transitions: jax.Array   # () int32 transitions rejected by the buffer so far
+    nonfinite_env_steps: jax.Array     # () int32 env steps the env flagged info['nonfinite'] so far
+    error_step: jax.Array              # () int32 global step of the first rejected update, -1 if none
+    error: dict                        # quantity -> bool: which were non-finite at that update
+
+
+class TrainFns(NamedTuple):
+    init: Callable      # key -> TrainState
+    warmup: Callable    # TrainState -> TrainState: the first warmup_chunks chunks (random actions, then learning)
+    chunk: Callable     # TrainState -> (TrainState, metrics)
+    evaluate: Callable  # (TrainState, key) -> metrics
+    train: Callable     # key -> (TrainState, metrics of every chunk (warm-up included) and the final evaluation)
+    num_chunks: int     # chunks to reach total_timesteps, warmup included
+    warmup_chunks: int  # chunks until learning has started
+    warmup_steps: int   # batched env steps with random actions
+
+
+def _all_finite(tree) -> jax.Array:
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)]))
+
+
+def _masked_mean(values: jax.Array, mask: jax.Array) -> jax.Array:
+    """Mean of values where mask; NaN (a blank CSV cell) where there is none."""
+    count = jnp.sum(mask)
+    return jnp.sum(jnp.where(mask, values, 0.0)) / jnp.where(count > 0, count, jnp.nan)
+
+
+def make_train(args: Args, env, eval_env=None) -> TrainFns:
+    """Pure functions for one seed; batch seeds with jax.vmap. `args` is static configuration."""
+    eval_env = env if eval_env is None else eval_env
+    obs_size, action_size, n = env.observation_size, env.action_size, args.num_envs
+    tx = optax.flatten(optax.adam(args.learning_rate))
+    warmup_steps = math.ceil(args.learning_starts / n)
+    num_chunks = math.ceil(math.ceil(args.total_timesteps / n) / args.steps_per_chunk)
+    warmup_chunks = min(num_chunks, math.ceil(warmup_steps / args.steps_per_chunk))
+    eval_steps = args.eval_max_steps or eval_env.episode_length
+    log_std_bounds = (args.log_std_min, args.log_std_max)
+
+    def normalize(obs_norm, obs):
+        return simba.rsnorm_apply(obs_norm, obs, clip=args.obs_clip)
+
+    @jax.custom_batching.custom_vmap
+    def make_learner(key):
+        params = init_params(key, args, obs_size, action_size)
+        return Learner(params, {name: params[name] for name in TARGET_NETWORKS},
+                       {name: tx.init(p) for name, p in params.items()})
+
+    @make_learner.def_vmap
+    def _(axis_size, in_batched, keys):  # vmapped over seeds: one seed after another (see init_twins)
+        learners = jax.lax.map(make_learner, keys)
+        return learners, jax.tree.map(lambda _: True, learners)
+
+    # Names of the quantities the non-finite guard checks, read off one abstract update.
+    learner_shape = jax.eval_shape(make_learner, jax.random.PRNGKey(0))
+    batch_shape = (jnp.zeros((1, obs_size)), jnp.zeros((1, action_size)), jnp.zeros(1), jnp.zeros((1, obs_size)),
+                   jnp.zeros(1))
+    _, m_shape, pm_shape = jax.eval_shape(functools.partial(update, args, tx), learner_shape, batch_shape,
+                                          jax.random.PRNGKey(0), jnp.bool_(True))
+    checked = sorted({**m_shape, **pm_shape}) + [f"params/{name}" for name in sorted(learner_shape.params)]
+
+    def init(key):
+        k_params, k_env, k_state = jax.random.split(key, 3)
+        zero = jnp.zeros((), jnp.int32)
+        return TrainState(
+            learner=make_learner(k_params), obs_norm=simba.rsnorm_init(obs_size),
+            buffer=buffer_init(args.buffer_size, obs_size, action_size),
+            env_state=jax.vmap(env.reset)(jax.random.split(k_env, n)), key=k_state, step=zero,
+            random_until=zero + warmup_steps,
+            nonfinite_transitions=zero, nonfinite_env_steps=zero, error_step=zero - 1,
+            error={name: jnp.zeros((), bool) for name in checked})
+
+    def collect(state: TrainState, key):
+        """One batched env step (random actions during warm-up) + buffer write + RSNorm update."""
+        obs = state.env_state.obs
+        obs_ok = jnp.all(jnp.isfinite(obs))
+        obs_norm = jax.tree.map(lambda new, old: jnp.where(obs_ok, new, old),
+                                simba.rsnorm_update(state.obs_norm, obs), state.obs_norm)
+        k_random, k_noise = jax.random.split(key)
+        action = jnp.where(state.step < state.random_until,
+                           jax.random.uniform(k_random, (n, action_size), minval=-1.0, maxval=1.0),
+                           sample_action(state.learner.params["actor"], normalize(obs_norm, obs),
+                                         jax.random.normal(k_noise, (n, action_size)), log_std_bounds)[0])
+        env_state = jax.vmap(env.step)(state.env_state, action)
+        buffer, dropped = buffer_add(state.buffer, obs, action, env_state.reward, env_state.final_obs,
+                                     env_state.terminated)
+        info = env_state.info
+        done = (env_state.terminated + env_state.truncated) > 0
+        env_metrics = {
+            "return_sum": jnp.sum(jnp.where(done, info["episode_return"], 0.0)),
+            "length_sum": jnp.sum(jnp.where(done, info["episode_length"], 0.0)),
+            "episodes": jnp.sum(done),
+            **{f"reward_terms/{k}": jnp.mean(v) for k, v in info["terms"].items()},
+        }
+        state = state._replace(
+            obs_norm=obs_norm, buffer=buffer, env_state=env_state, step=state.step + 1,
+            nonfinite_transitions=state.nonfinite_transitions + dropped,
+            nonfinite_env_steps=state.nonfinite_env_steps + jnp.sum(info["nonfinite"] > 0).astype(jnp.int32))
+        return state, env_metrics
+
+    def guarded_update(state, index):
+        """Update number `index` of the chunk. Discarded during warm-up; undone (and the first occurrence
+        recorded) if a loss or parameter is non-finite."""
+        key, k_batch, k_update = jax.random.split(state.key, 3)
+        obs, action, reward, next_obs, terminated = buffer_sample(state.buffer, k_batch, args.batch_size)
+        batch = (normalize(state.obs_norm, obs), action, reward, normalize(state.obs_norm, next_obs), terminated)
+        do_policy = index % args.policy_frequency == 0  # from the scan index, so unbatched under vmap
+        learner, metrics, policy_metrics = update(args, tx, state.learner, batch, k_update, do_policy)
+        bad = {name: ~jnp.isfinite(v) for name, v in {**metrics, **policy_metrics}.items()}
+        bad.update({f"params/{name}": ~_all_finite(p) for name, p in learner.params.items()})
+        learning = state.step >= state.random_until  # the buffer holds >= learning_starts transitions
+        any_bad = jnp.any(jnp.stack(list(bad.values()))) & learning
+        keep = any_bad | ~learning
+        learner = jax.tree.map(lambda new, old: jnp.where(keep, old, new), learner, state.learner)
+        first = any_bad & (state.error_step < 0)
+        state = state._replace(
+            learner=learner, key=key,
+            error_step=jnp.where(first, state.step * n, state.error_step),
+            error={name: jnp.where(first, bad[name], v) for name, v in state.error.items()})
+        return state, (metrics, policy_metrics, ~keep, do_policy & ~keep, any_bad)
+
+    def chunk(state: TrainState):
+        def iteration(state, i):
+            key, sub = jax.random.split(state.key)
+            state, env_metrics = collect(state._replace(key=key), sub)
+            u = args.updates_per_step
+            state, out = jax.lax.scan(guarded_update, state, i * u + jnp.arange(u))
+            return state, (env_metrics, out)
+
+        state, (env_m, (m, pm, ok, ok_policy, bad)) = jax.lax.scan(iteration, state,
+                                                                   jnp.arange(args.steps_per_chunk))
+        episodes = jnp.sum(env_m.pop("episodes"))
+        metrics = {
+            "charts/episodic_return": jnp.sum(env_m.pop("return_sum")) / jnp.where(episodes > 0, episodes, jnp.nan),
+            "charts/episodic_length": jnp.sum(env_m.pop("length_sum")) / jnp.where(episodes > 0, episodes, jnp.nan),
+            "charts/episodes": episodes.astype(jnp.float32),
+            "charts/nonfinite_transitions": state.nonfinite_transitions.astype(jnp.float32),
+            "charts/nonfinite_env_steps": state.nonfinite_env_steps.astype(jnp.float32),
+            "charts/rejected_updates": jnp.sum(bad).astype(jnp.float32),
+            **{k: jnp.mean(v) for k, v in env_m.items()},
+            **{k: _masked_mean(v, ok) for k, v in m.items()},
+            **{k: _masked_mean(v, ok_policy) for k, v in pm.items()},
+        }
+        return state, metrics
+
+    def evaluate(state: TrainState, key: jax.Array) -> dict:
+        """num_eval_envs episodes of at most eval_steps steps; only each env's first episode counts."""
+        m = args.num_eval_envs
+        k_reset, k_noise = jax.random.split(key)
+        actor, obs_norm = state.learner.params["actor"], state.obs_norm
+
+        def body(carry, k):
+            env_state, ret, length, success, finished = carry
+            noise = jnp.zeros((m, action_size)) if args.eval_deterministic else jax.random.normal(k, (m, action_size))
+            action = sample_action(actor, normalize(obs_norm, env_state.obs), noise, log_std_bounds)[0]
+            env_state = jax.vmap(eval_env.step)(env_state, action)
+            live = ~finished
+            done = (env_state.terminated + env_state.truncated) > 0
+            ret = ret + jnp.where(live, env_state.reward, 0.0)
+            success = jnp.where(live & done, env_state.info["success"] > 0, success)
+            return (env_state, ret, length + live, success, finished | done), None
+
+        env_state = jax.vmap(eval_env.reset)(jax.random.split(k_reset, m))
+        zeros = jnp.zeros(m)
+        carry = (env_state, zeros, zeros, jnp.zeros(m, bool), jnp.zeros(m, bool))
+        _, ret, length, success, finished = jax.lax.scan(body, carry, jax.random.split(k_noise, eval_steps))[0]
+        success = jnp.where(finished, success, ret >= SUCCESS_RETURN)  # rewards are >= 0 on g1-window-v0
+        return dict(zip(EVAL_KEYS, (jnp.mean(ret), jnp.mean(length), jnp.mean(success.astype(jnp.float32)))))
+
+    def warmup(state: TrainState) -> TrainState:
+        return jax.lax.scan(lambda s, _: (chunk(s)[0], None), state, None, length=warmup_chunks)[0]
+
+    def train(key: jax.Array):
+        """init, then num_chunks chunks (the first warmup_chunks of them are the warm-up), then evaluate."""
+        k_init, k_eval = jax.random.split(key)
+        state, metrics = jax.lax.scan(lambda s, _: chunk(s), init(k_init), None, length=num_chunks)
+        return state, {**metrics, **evaluate(state, k_eval)}
+
+    return TrainFns(init, warmup, chunk, evaluate, train, num_chunks, warmup_chunks, warmup_steps)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Checkpoints: one pickle of numpy arrays per seed, written atomically.
+# ---------------------------------------------------------------------------------------------------
+
+def save_checkpoint(path: str, args: Args, state: TrainState, seed_index: int, run_names: list, global_step: int):
+    state = jax.tree.map(lambda x: np.asarray(x[seed_index]), jax.device_get(state))
+    payload = {
+        "format": "g1-checkpoint-1", "script": os.path.basename(__file__), "args": dataclasses.asdict(args),
+        "seed_index": seed_index, "run_names": list(run_names), "global_step": int(global_step),
+        "state": jax.tree.leaves(state._replace(buffer=None)),
+        "buffer": jax.tree.leaves(state.buffer) if args.save_buffer else None,
+    }
+    tmp = f"{path}.tmp"
+    with open(tmp, "wb") as f:
+        pickle.dump(payload, f, protocol=pickle.HIGHEST_PROTOCOL)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def load_checkpoints(path: str, template: TrainState):
+    """Load `path` and its sibling seeds' checkpoints; stack them on the template's structure (leading seed axis).
+
+    Returns (state, payload of `path`, buffer_restored)."""
+    with open(path, "rb") as f:
+        first = pickle.load(f)
+    root = os.path.dirname(os.path.dirname(os.path.abspath(path)))
+    payloads = []
+    for i, name in enumerate(first["run_names"]):
+        if i == first["seed_index"]:
+            payloads.append(first)
+            continue
+        with open(os.path.join(root, name, "checkpoint.pkl"), "rb") as f:
+            payloads.append(pickle.load(f))
+    stacked = [np.stack(leaves) for leaves in zip(*[p["state"] for p in payloads])]
+    state = jax.tree.unflatten(jax.tree.structure(template._replace(buffer=None)), stacked)
+    has_buffer = all(p["buffer"] is not None for p in payloads)
+    if has_buffer:
+        buffer = jax.tree.unflatten(jax.tree.structure(template.buffer),
+                                    [np.stack(leaves) for leaves in zip(*[p["buffer"] for p in payloads])])
+    else:
+        buffer = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), template.buffer)
+    return jax.tree.map(jnp.asarray, state._replace(buffer=buffer)), first, has_buffer
+
+
+def check_resume_args(args: Args, saved: dict) -> None:
+    diff = [f"{_flag(k)} (checkpoint {saved[k]!r}, now {getattr(args, k)!r})"
+            for k in saved if k not in RESUMABLE_CHANGES and saved[k] != getattr(args, k)]
+    if diff:
+        raise ValueError("--resume needs the checkpoint's arguments; these differ: " + ", ".join(diff))
+
+
+# ---------------------------------------------------------------------------------------------------
+# The Python loop: logging, evaluation, checkpoints, the non-finite stop.
+# ---------------------------------------------------------------------------------------------------
+
+def _fmt(value) -> str:
+    value = float(value)
+    return "" if not math.isfinite(value) else repr(value)
+
+
+def _nanmean(x) -> float:
+    x = np.asarray(x, np.float64)
+    return float(np.mean(x[np.isfinite(x)])) if np.isfinite(x).any() else float("nan")
+
+
+@functools.cache
+def batched(fns: TrainFns):
+    """init, chunk and evaluate over a leading seed axis, jitted (cached per make_train result). The Python
+    loop warms up through `chunk` (its first iterations act randomly): one compiled program steps the envs."""
+    donate = () if jax.default_backend() == "cpu" else (0,)  # donation halves the buffer's memory on GPU
+    init_one = jax.jit(fns.init)
+
+    def init(keys):  # seed by seed, not vmapped: see init_twins
+        return jax.tree.map(lambda *x: jnp.stack(x), *[init_one(k) for k in keys])
+
+    return init, jax.jit(over_seeds(fns.chunk), donate_argnums=donate), jax.jit(over_seeds(fns.evaluate))
+
+
+def over_seeds(f):
+    """jax.vmap over the leading seed axis; with one seed, index it away instead. MJX's Warp backend
+    batches exactly one axis (the envs), so Warp runs one seed per process."""
+    def g(*args):
+        if jax.tree.leaves(args)[0].shape[0] == 1:
+            return jax.tree.map(lambda x: x[None], f(*jax.tree.map(lambda x: x[0], args)))
+        return jax.vmap(f)(*args)
+    return g
+
+
+def run(args: Args, env, eval_env=None, fns: TrainFns | None = None) -> int:
+    """Train args.num_seeds seeds; returns the process exit code (1 after a non-finite update). charts/SPS
+    counts env steps per second of chunk time only (no evaluation or checkpoints), from the second chunk on.
+
+    `fns` may pass a make_train result to reuse its compiled code (tests); it must come from the same
+    env and args up to the loop-level fields (total_timesteps, eval/checkpoint cadence, resume)."""
+    validate_args(args)
+    fns = make_train(args, env, eval_env) if fns is None else fns
+    seeds = np.arange(args.seed, args.seed + args.num_seeds)
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds))
+    init, chunk, evaluate = batched(fns)
+
+    if args.resume:
+        with open(args.resume, "rb") as f:
+            check_resume_args(args, pickle.load(f)["args"])
+        state, saved, has_buffer = load_checkpoints(args.resume, jax.eval_shape(jax.vmap(fns.init), keys))
+        run_names, global_step = saved["run_names"], saved["global_step"]
+        print(f"resumed {', '.join(run_names)} at global step {global_step:,}")
+        if not has_buffer:  # refill it with random actions first; these steps count
+            state = state._replace(random_until=state.step + fns.warmup_steps)
+    else:
+        stamp = int(time.time())
+        run_names = [f"{args.exp_name}__{s}__{stamp}" for s in seeds]
+        state = init(keys)
+        global_step = 0
+    runs_root = os.path.dirname(os.path.dirname(os.path.abspath(args.resume))) if args.resume else "runs"
+    run_dirs = [os.path.join(runs_root, name) for name in run_names]
+    for d in run_dirs:
+        os.makedirs(d, exist_ok=True)
+    params = jax.tree.map(lambda x: x[0], state.learner.params)
+    print("parameters: " + ", ".join(f"{name} {simba.num_params(p):,}" for name, p in params.items())
+          + f" (total {simba.num_params(params):,})")
+    if int(state.random_until[0]) > int(state.step[0]):
+        print(f"warm-up: uniform-random actions until global step {int(state.random_until[0]) * args.num_envs:,}")
+    if global_step >= args.total_timesteps:
+        print(f"nothing to do: the checkpoint is at {global_step:,} >= --total-timesteps {args.total_timesteps:,}")
+        return 0
+
+    csv_paths = [os.path.join(d, "metrics.csv") for d in run_dirs]
+    ckpt_paths = [os.path.join(d, "checkpoint.pkl") for d in run_dirs]
+    fieldnames = None
+    if args.resume and os.path.exists(csv_paths[0]):
+        with open(csv_paths[0], newline="") as f:
+            fieldnames = next(csv.reader(f), None)
+    next_eval = (global_step // args.eval_every + 1) * args.eval_every
+    next_ckpt = (global_step // args.checkpoint_every + 1) * args.checkpoint_every
+    last_good = ckpt_paths[0] if args.resume else None
+    eval_metrics = {k: np.full(args.num_seeds, np.nan) for k in EVAL_KEYS}
+    last_return = np.full(args.num_seeds, np.nan)
+    timed_steps, timed_seconds, compiled = 0, 0.0, False
+    start_step = global_step
+
+    while global_step < args.total_timesteps:
+        t0 = time.time()
+        state, metrics = chunk(state)
+        metrics = jax.device_get(metrics)
+        seconds = time.time() - t0
+        step = int(state.step[0]) * args.num_envs
+        if compiled:  # SPS excludes the first chunk, which includes compilation
+            timed_steps, timed_seconds = timed_steps + step - global_step, timed_seconds + seconds
+        compiled, global_step = True, step
+        sps = timed_steps / timed_seconds if timed_seconds > 0 else float("nan")
+        metrics["charts/SPS"] = np.full(args.num_seeds, sps)
+        error_step = np.asarray(state.error_step)
+        finished = global_step >= args.total_timesteps
+        evaluated = global_step >= next_eval or finished
+        if evaluated:
+            eval_keys = jax.vmap(jax.random.fold_in)(jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds + 10**6)),
+                                                     jnp.full(args.num_seeds, global_step, jnp.uint32))
+            eval_metrics = jax.device_get(evaluate(state, eval_keys))
+            while next_eval <= global_step:
+                next_eval += args.eval_every
+        if fieldnames is None:
+            fieldnames = ["global_step", "wall_time"] + sorted(metrics) + list(EVAL_KEYS)
+        for i, path in enumerate(csv_paths):
+            row = {"global_step": global_step, "wall_time": repr(time.time())}
+            row.update({k: _fmt(v[i]) for k, v in metrics.items()})
+            row.update({k: _fmt(eval_metrics[k][i]) if evaluated else "" for k in EVAL_KEYS})
+            new_file = not os.path.exists(path)
+            with open(path, "a", newline="") as f:
+                writer = csv.DictWriter(f, fieldnames=fieldnames, extrasaction="ignore")
+                if new_file:
+                    writer.writeheader()
+                writer.writerow(row)
+        last_return = np.where(np.isfinite(metrics["charts/episodic_return"]), metrics["charts/episodic_return"],
+                               last_return)
+        eta = (args.total_timesteps - global_step) / sps if sps > 0 else float("nan")
+        print(f"step {global_step:>10,} | {sps:8,.0f} SPS | ETA {eta / 60:6.1f} min | "
+              f"train return {_nanmean(last_return):7.2f} | eval return {_nanmean(eval_metrics[EVAL_KEYS[0]]):7.2f} | "
+              f"success {_nanmean(eval_metrics[EVAL_KEYS[2]]):4.0%}", flush=True)
+
+        if (error_step >= 0).any():
+            errors = jax.device_get(state.error)
+            for i in np.flatnonzero(error_step >= 0):
+                names = [k for k in sorted(errors) if errors[k][i]]
+                print(f"error: non-finite {', '.join(names)} in the update at global step {int(error_step[i]):,} "
+                      f"(seed {seeds[i]}); that update was undone, training stops here without checkpointing. "
+                      f"Last good checkpoint: {last_good or 'none'}", file=sys.stderr, flush=True)
+            return 1
+        if global_step >= next_ckpt or finished:
+            for i, path in enumerate(ckpt_paths):
+                save_checkpoint(path, args, state, i, run_names, global_step)
+            last_good = ckpt_paths[0]
+            while next_ckpt <= global_step:
+                next_ckpt += args.checkpoint_every
+    print(f"done: {global_step - start_step:,} env steps per seed; runs in {', '.join(run_dirs)}")
+    return 0
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    try:
+        validate_args(args)
+    except ValueError as e:
+        sys.exit(f"{os.path.basename(__file__)}: {e}")
+    from g1_window_env import EnvConfig, G1WindowEnv
+
+    env = G1WindowEnv(EnvConfig(impl=args.impl), num_envs=args.num_envs * args.num_seeds)
+    eval_env = G1WindowEnv(EnvConfig(impl=args.impl), num_envs=args.num_eval_envs * args.num_seeds)
+    if env.impl == "warp" and args.num_seeds > 1:  # see over_seeds
+        sys.exit(f"{os.path.basename(__file__)}: --num-seeds > 1 needs --impl jax (MJX's Warp backend batches "
+                 "only the env axis); run one process per seed with Warp")
+    sys.exit(run(args, env, eval_env))
