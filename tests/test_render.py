@@ -1,0 +1,229 @@
+"""Tests for tools/render.py: the GL backend choice, a 3-step zero-action rollout drawn at 64x48 (one compiled
+step function shared by every test), the GIF writer, the command line's glue, load_policy on a tiny flowrl.py
+checkpoint written by flowrl.save_checkpoint, each script's deterministic action, and load_policy's errors."""
+
+import ctypes.util
+import os
+import pickle
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tools"))
+
+import render  # noqa: E402  (sets MUJOCO_GL when unset)
+
+PIL = pytest.importorskip("PIL")
+from PIL import Image  # noqa: E402
+
+import flowrl  # noqa: E402
+import ppo  # noqa: E402
+import sac  # noqa: E402
+import simba  # noqa: E402
+import snqf  # noqa: E402
+
+STEPS, W, H = 3, 64, 48
+
+
+def zero_policy(obs):
+    return jnp.zeros(obs.shape[:-1] + (render.ACTION_SIZE,))
+
+
+# ------------------------------------------------------------------------------------------------ fixtures
+
+@pytest.fixture(scope="module")
+def env():
+    return render.make_env()
+
+
+@pytest.fixture(scope="module")
+def gl(env):
+    """Skip the drawing tests where the machine has no headless OpenGL at all (neither OSMesa nor an EGL vendor
+    library); fail where one is installed but no context can be made (a real problem)."""
+    try:
+        render.make_renderer(env.mj_model, H, W).close()
+    except render.RenderBackendError as e:
+        if any(ctypes.util.find_library(name) for name in ("OSMesa", "EGL_mesa", "EGL_nvidia")):
+            raise
+        pytest.skip(f"no headless OpenGL library: {e}")
+
+
+@pytest.fixture(scope="module")
+def rollout(env, gl):
+    """3 zero-action steps at 64x48: compiles the step function (the cost of this module)."""
+    return render.render_frames(env, zero_policy, STEPS, W, H, jax.random.PRNGKey(0))
+
+
+# ------------------------------------------------------------------------------------------------ backend
+
+def test_choose_gl_backend(monkeypatch):
+    assert os.environ["MUJOCO_GL"]  # set at import when it was unset
+    monkeypatch.setenv("MUJOCO_GL", " OSMesa ")
+    assert render.choose_gl_backend() == "osmesa"
+    monkeypatch.setenv("MUJOCO_GL", "glfw")
+    assert render.choose_gl_backend() == "glfw"
+    monkeypatch.delenv("MUJOCO_GL")
+    assert render.choose_gl_backend() in ("egl", "osmesa")
+    real_find = ctypes.util.find_library
+    for gpu, osmesa, want in ((True, True, "egl"), (False, True, "osmesa"), (False, False, "egl")):
+        monkeypatch.setattr(render, "_nvidia_gpu_visible", lambda gpu=gpu: gpu)
+        monkeypatch.setattr(ctypes.util, "find_library",
+                            lambda name, osmesa=osmesa: ("libOSMesa.so.8" if osmesa else None) if name == "OSMesa"
+                            else real_find(name))
+        assert render.choose_gl_backend() == want, (gpu, osmesa)
+
+
+def test_renderer_error_names_backend_and_install(env, monkeypatch):
+    def broken(*args, **kwargs):
+        raise AttributeError("'NoneType' object has no attribute 'glGetError'")
+
+    monkeypatch.setattr(render.mujoco, "Renderer", broken)
+    monkeypatch.setattr(render, "_use_backend", lambda backend: None)  # keep mujoco's real context class
+    for backend, package in (("osmesa", "libosmesa6"), ("egl", "libegl1")):
+        monkeypatch.setenv("MUJOCO_GL", backend)
+        with pytest.raises(render.RenderBackendError, match=f"MUJOCO_GL='{backend}'.*{package}"):
+            render.make_renderer(env.mj_model, H, W)
+
+
+# ------------------------------------------------------------------------------------------------ rollout
+
+def test_render_frames(rollout):
+    frames, episode_return, length = rollout
+    assert frames.dtype == np.uint8 and frames.shape == (STEPS + 1, H, W, 3)
+    assert length == STEPS and np.isfinite(episode_return) and episode_return > 0
+    for f in frames:  # a scene, not a blank image: many colours, some spread
+        assert len(np.unique(f.reshape(-1, 3), axis=0)) > 20 and f.std() > 10
+    moved = [not np.array_equal(a, b) for a, b in zip(frames[:-1], frames[1:])]
+    assert any(moved), "the robot did not move between frames"
+
+
+def test_render_frames_every_and_cameras(env, rollout):
+    frames, _, length = render.render_frames(env, zero_policy, STEPS, W, H, jax.random.PRNGKey(0), every=2)
+    assert length == STEPS and frames.shape == (3, H, W, 3)  # first state, step 2, last step
+    np.testing.assert_array_equal(frames[0], rollout[0][0])  # same seed, same start
+    free, _, _ = render.render_frames(env, zero_policy, 1, W, H, jax.random.PRNGKey(0), camera="free")
+    assert free.shape == (2, H, W, 3) and not np.array_equal(free[0], rollout[0][0])
+    with pytest.raises(ValueError, match="no camera 'nope'.*'side'"):
+        render.render_frames(env, zero_policy, 1, W, H, jax.random.PRNGKey(0), camera="nope")
+
+
+# ------------------------------------------------------------------------------------------------ video files
+
+def test_write_gif(tmp_path, rollout):
+    frames = np.zeros((5, H, W, 3), np.uint8)
+    for i in range(5):
+        frames[i, :, : (i + 1) * 10] = (200, 40 * i, 30)
+    path = tmp_path / "x.gif"
+    render.write_video(path, frames, fps=25)
+    assert path.read_bytes()[:4] == b"GIF8"
+    with Image.open(path) as im:
+        assert im.n_frames == 5 and im.size == (W, H) and im.info["duration"] == 40
+        im.seek(4)
+        assert np.abs(np.asarray(im.convert("RGB"), int) - frames[4]).max() <= 8
+    render.write_gif(tmp_path / "rollout.gif", rollout[0], fps=50)
+    with Image.open(tmp_path / "rollout.gif") as im:  # Pillow merges identical consecutive frames
+        assert 1 < im.n_frames <= len(rollout[0])
+
+
+def test_mp4_needs_imageio(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "imageio", None)
+    monkeypatch.setitem(sys.modules, "imageio.v2", None)
+    with pytest.raises(ValueError, match="imageio"):
+        render.write_video(tmp_path / "x.mp4", np.zeros((2, H, W, 3), np.uint8), fps=25)
+
+
+def test_command_line(tmp_path, env, rollout, monkeypatch, capsys):
+    """main() end to end, with the module's env and zero policy (no new compile)."""
+    monkeypatch.setattr(render, "make_env", lambda: env)
+    monkeypatch.setattr(render, "random_policy", lambda script, seed: (flowrl.Args(), zero_policy))
+    out = tmp_path / "cli.gif"
+    argv = ["--random-policy", "flowrl", "--out", str(out), "--steps", "2", "--width", str(W), "--height",
+            str(H), "--fps", "50", "--fast-reset"]
+    assert render.main(argv) == 0
+    assert "episode return" in capsys.readouterr().out
+    with Image.open(out) as im:
+        assert im.size == (W, H) and im.info["duration"] == 20
+    with pytest.raises(SystemExit):
+        render.parse_args([])  # neither a checkpoint nor --random-policy
+    assert render.main([str(tmp_path / "missing.pkl")]) == 1
+
+
+# ------------------------------------------------------------------------------------------------ policies
+
+TINY = dict(hidden=16, expansion=2, actor_blocks=1, critic_blocks=1)
+
+
+@pytest.fixture(scope="module")
+def tiny_checkpoint(env, tmp_path_factory):
+    """A flowrl.py checkpoint written by flowrl.save_checkpoint from a TrainState of a tiny config: the template
+    from eval_shape of make_train(args, env).init (nothing compiled; render caches it for load_policy), zeros,
+    real parameters and a non-trivial normaliser."""
+    args = flowrl.Args(num_envs=2, buffer_size=8, batch_size=4, value_blocks=1, save_buffer=False, **TINY)
+    template = render.train_state_template(flowrl, args, env)
+    state = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), template)
+    params = flowrl.init_params(jax.random.PRNGKey(1), args, env.observation_size, env.action_size)
+    obs_norm = simba.RSNormState(mean=jnp.full(env.observation_size, 0.1), var=jnp.full(env.observation_size, 4.0),
+                                 count=jnp.float32(100.0))
+    state = state._replace(learner=state.learner._replace(params=params), obs_norm=obs_norm)
+    path = tmp_path_factory.mktemp("run") / "checkpoint.pkl"
+    flowrl.save_checkpoint(str(path), args, jax.tree.map(lambda x: np.asarray(x)[None], state), 0, ["run"], 0)
+    return path, params, obs_norm
+
+
+def test_load_policy(env, tiny_checkpoint):
+    path, params, obs_norm = tiny_checkpoint
+    args, policy = render.load_policy(path, env)
+    assert isinstance(args, flowrl.Args) and args.hidden == 16 and args.resume is None
+    obs = jax.random.normal(jax.random.PRNGKey(2), (env.observation_size,))
+    action = np.asarray(policy(obs))
+    want = flowrl.flow_action(params["actor"], simba.rsnorm_apply(obs_norm, obs, clip=args.obs_clip),
+                              jnp.zeros(env.action_size), args.flow_steps)
+    assert action.shape == (env.action_size,) and np.all(np.abs(action) <= 1)
+    np.testing.assert_allclose(action, want, rtol=1e-5, atol=1e-6)
+    assert np.abs(action).max() > 1e-3
+
+
+def test_deterministic_actions_of_every_script():
+    """Each script's evaluate action: flow from a^0 = 0 (flowrl, snqf), tanh of the mean (sac), the mean (ppo)."""
+    obs = 3.0 * jax.random.normal(jax.random.PRNGKey(3), (2, render.OBS_SIZE))
+    norm = simba.RSNormState(jnp.full(render.OBS_SIZE, 0.5), jnp.full(render.OBS_SIZE, 2.0), jnp.float32(10.0))
+    obs_n = simba.rsnorm_apply(norm, obs, clip=10.0)
+    for mod in (flowrl, snqf, sac, ppo):
+        args = mod.Args(**TINY)
+        actor = mod.init_params(jax.random.PRNGKey(4), args, render.OBS_SIZE, render.ACTION_SIZE)["actor"]
+        got = np.asarray(render.make_policy(mod, args, actor, norm)(obs))
+        if mod in (flowrl, snqf):
+            want = mod.flow_action(actor, obs_n, jnp.zeros((2, render.ACTION_SIZE)), args.flow_steps)
+        elif mod is sac:
+            want = jnp.tanh(sac.gaussian_params(actor, obs_n, (args.log_std_min, args.log_std_max))[0])
+        else:
+            want = simba.apply(actor, obs_n)
+        assert got.shape == (2, render.ACTION_SIZE), mod.__name__
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6, err_msg=mod.__name__)
+
+
+def test_load_policy_errors(tmp_path, env, tiny_checkpoint):
+    junk = tmp_path / "junk.pkl"
+    junk.write_bytes(b"not a pickle")
+    with pytest.raises(ValueError, match="not a checkpoint"):
+        render.load_policy(junk, env)
+    with open(tmp_path / "dict.pkl", "wb") as f:
+        pickle.dump({"weights": []}, f)
+    with pytest.raises(ValueError, match="not a checkpoint"):
+        render.load_policy(tmp_path / "dict.pkl", env)
+    with open(tiny_checkpoint[0], "rb") as f:
+        payload = pickle.load(f)
+    with open(tmp_path / "other.pkl", "wb") as f:
+        pickle.dump({**payload, "script": "dqn.py"}, f)
+    with pytest.raises(ValueError, match="'dqn.py'"):
+        render.load_policy(tmp_path / "other.pkl", env)
+    with open(tmp_path / "short.pkl", "wb") as f:
+        pickle.dump({**payload, "state": payload["state"][:3]}, f)
+    with pytest.raises(ValueError, match="fewer than"):
+        render.load_policy(tmp_path / "short.pkl", env)

@@ -1,0 +1,436 @@
+"""Render one evaluation episode of a trained policy on g1-window-v0 as a GIF (or MP4).
+
+    python tools/render.py runs/<run>/checkpoint.pkl --out rollout.gif [--steps 300] \
+        [--width 480 --height 360] [--camera side|free|NAME] [--fps 25] [--seed 0]
+
+`--random-policy flowrl|snqf|sac|ppo` (instead of a checkpoint) renders freshly initialised parameters of that
+script (seeded by --seed), for demos and for checking the renderer without a trained run.
+
+The checkpoint is one seed's `checkpoint.pkl` (its siblings of other seeds are not read) written by flowrl.py, snqf.py, sac.py or ppo.py. Its "script" names
+the module to import; its "args" rebuild that script's Args; the parameters and the observation normaliser are
+the first two fields (`learner`, `obs_norm`) of the script's TrainState, whose structure comes from
+`jax.eval_shape` of the script's own `make_train(args, env).init` (nothing is compiled for that). The action is
+the deterministic one of each script's `evaluate`, always (whatever --eval-deterministic the run used):
+flowrl/snqf integrate the flow from a^0 = 0, sac takes tanh of the Gaussian mean, ppo the Gaussian mean.
+
+Rollout: the MJX env (`g1_window_env.G1WindowEnv`, impl "jax", one env) starts from `env.reset` (jitted; with
+--fast-reset through the step function's auto-reset instead, one compiled program fewer) and is stepped by one
+jitted function (policy + `env.step`) until the episode terminates or is truncated, or --steps steps have passed;
+the episode return and length are printed. C MuJoCo only draws: after each step the state's qpos/qvel are copied into an
+`mujoco.MjData` of the env's MjModel, `mj_forward` places the bodies and `mujoco.Renderer` draws a frame.
+Frames are taken every round(50 / fps) control steps (the env runs at 50 Hz), so the video plays in real time
+(--fps 50: every step); the first and the last state are always drawn.
+
+Renderer backend (MUJOCO_GL), chosen before mujoco is imported unless MUJOCO_GL is already set: "egl" when an
+NVIDIA GPU is visible, else "osmesa" when libOSMesa is installed, else "egl" (Mesa's EGL renders on the CPU with
+llvmpipe; Debian/Ubuntu: apt-get install libegl1 libegl-mesa0). If no OpenGL context can be made, the error
+says which backend was tried and what to install.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes.util
+import dataclasses
+import functools
+import gc
+import importlib
+import os
+import pickle
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+SCRIPTS = ("flowrl.py", "snqf.py", "sac.py", "ppo.py")
+HEADLESS_BACKENDS = ("egl", "osmesa")
+
+
+def _nvidia_gpu_visible() -> bool:
+    if os.path.exists("/dev/nvidia0"):
+        return True
+    if shutil.which("nvidia-smi") is None:
+        return False
+    try:
+        return subprocess.run(["nvidia-smi", "-L"], capture_output=True, timeout=20).returncode == 0
+    except (OSError, subprocess.SubprocessError):
+        return False
+
+
+def choose_gl_backend() -> str:
+    """MUJOCO_GL to render with: an existing MUJOCO_GL as is (lower-cased, as mujoco reads it); else "egl"
+    with an NVIDIA GPU, "osmesa" when libOSMesa is loadable, otherwise "egl" (Mesa's EGL renders on the CPU)."""
+    current = os.environ.get("MUJOCO_GL", "").strip().lower()
+    if current:
+        return current
+    if _nvidia_gpu_visible():
+        return "egl"
+    if ctypes.util.find_library("OSMesa"):
+        return "osmesa"
+    return "egl"
+
+
+INSTALL_HINTS = {
+    "egl": "Mesa's EGL for CPU rendering (Debian/Ubuntu: apt-get install libegl1 libegl-mesa0 libgl1) or, with an "
+           "NVIDIA GPU, the driver's EGL (libEGL_nvidia); or install libosmesa6 and set MUJOCO_GL=osmesa",
+    "osmesa": "OSMesa (Debian/Ubuntu: apt-get install libosmesa6), or set MUJOCO_GL=egl with Mesa's EGL "
+              "(apt-get install libegl1 libegl-mesa0)",
+}
+
+
+class RenderBackendError(RuntimeError):
+    """No OpenGL context could be created for mujoco.Renderer."""
+
+
+def backend_error(backend: str, failure: str) -> RenderBackendError:
+    hint = INSTALL_HINTS.get(backend, "a display for GLFW, or set MUJOCO_GL=egl (Mesa's EGL: apt-get install "
+                                      "libegl1 libegl-mesa0) or MUJOCO_GL=osmesa (apt-get install libosmesa6)")
+    return RenderBackendError(f"could not create an OpenGL context for mujoco.Renderer with MUJOCO_GL={backend!r} "
+                              f"({failure}). Install {hint}.")
+
+
+# Before mujoco is imported (g1_window_env and the scripts import it), which reads MUJOCO_GL once.
+os.environ.setdefault("MUJOCO_GL", choose_gl_backend())
+try:
+    import mujoco
+except Exception as e:  # e.g. MUJOCO_GL=osmesa without libOSMesa fails inside PyOpenGL with an AttributeError
+    _error = backend_error(os.environ["MUJOCO_GL"], f"import mujoco failed: {type(e).__name__}: {e}")
+    if __name__ == "__main__":
+        sys.exit(f"render.py: {_error}")
+    raise _error from e
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import simba  # noqa: E402
+from g1_window_env import ACTION_SIZE, FRAME_SKIP, OBS_SIZE, EnvConfig, G1WindowEnv  # noqa: E402
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Renderer
+# ----------------------------------------------------------------------------------------------------------------
+def _use_backend(backend: str) -> None:
+    """If mujoco was imported before MUJOCO_GL was set (by another module of the same process, e.g. a test
+    session), it picked GLFW, which needs a display; switch its context class to the headless backend chosen."""
+    try:
+        from mujoco.rendering.classic import gl_context
+    except ImportError:
+        return
+    if backend not in HEADLESS_BACKENDS or getattr(gl_context, "_MUJOCO_GL", None) != "":
+        return  # mujoco already uses what MUJOCO_GL said when it was imported
+    gl_context.GLContext = importlib.import_module(f"mujoco.{backend}").GLContext
+    gl_context._MUJOCO_GL = backend
+
+
+def make_renderer(model: mujoco.MjModel, height: int, width: int) -> mujoco.Renderer:
+    """mujoco.Renderer with the backend of MUJOCO_GL; a RenderBackendError that says what to install if no OpenGL
+    context can be made. Enlarges the model's offscreen buffer when the image is bigger. Close it when done."""
+    backend = os.environ.get("MUJOCO_GL", "").strip().lower() or "glfw"
+    if width > model.vis.global_.offwidth or height > model.vis.global_.offheight:
+        model.vis.global_.offwidth = max(width, model.vis.global_.offwidth)
+        model.vis.global_.offheight = max(height, model.vis.global_.offheight)
+    failure = None
+    try:
+        _use_backend(backend)
+        return mujoco.Renderer(model, height=height, width=width)
+    except Exception as e:  # noqa: BLE001 - every backend fails differently (EGLError, AttributeError, FatalError)
+        failure = f"{type(e).__name__}: {e}"
+    # The half-built Renderer's __del__ raises too; collect it quietly before raising the clear error.
+    hook, sys.unraisablehook = sys.unraisablehook, lambda _: None
+    try:
+        gc.collect()
+    finally:
+        sys.unraisablehook = hook
+    raise backend_error(backend, failure)
+
+
+def _camera(model: mujoco.MjModel, name: str):
+    """A fixed camera of the model by name, or a free camera following the pelvis for "free"."""
+    if name == "free":
+        cam = mujoco.MjvCamera()
+        mujoco.mjv_defaultFreeCamera(model, cam)
+        cam.distance, cam.azimuth, cam.elevation = 3.2, 45.0, -15.0  # from behind-left of the robot
+        return cam
+    if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, name) < 0:
+        names = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_CAMERA, i) for i in range(model.ncam)]
+        raise ValueError(f"the model has no camera {name!r}; use one of {names + ['free']}")
+    return name
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Rollout
+# ----------------------------------------------------------------------------------------------------------------
+def make_env() -> G1WindowEnv:
+    return G1WindowEnv(EnvConfig(impl="jax"), num_envs=1)
+
+
+@functools.cache
+def _step_fn(env):
+    """One compiled program per env: action = policy(obs), then env.step (policies are jax.tree_util.Partial
+    pytrees, so parameters are arguments, not constants, and one policy function compiles once)."""
+    return jax.jit(lambda policy, state: env.step(state, policy(state.obs)))
+
+
+@functools.cache
+def _reset_fn(env):
+    return jax.jit(env.reset)
+
+
+@functools.cache
+def _state_shape(env):
+    return jax.eval_shape(env.reset, jax.random.PRNGKey(0))
+
+
+def _first_state(env, key, policy, step, exact_reset: bool):
+    """The episode's first state. exact_reset: jax.jit(env.reset)(key), as the scripts' evaluate starts (one more
+    compiled program: tens of seconds on CPU). Otherwise env.reset through the compiled step: a placeholder state
+    at t = episode_length - 1 is truncated by `step`, which auto-resets it from the same key split as env.reset.
+    That episode starts as training's auto-reset episodes do: same obs, head position and key as env.reset, but
+    its data is not forwarded yet (the first mj_step does that; quaternions in qpos are not normalised until
+    then), so the trajectory differs from env.reset's by float rounding (about 1e-4 in obs after a step)."""
+    if exact_reset:
+        return _reset_fn(env)(key)
+    placeholder = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), _state_shape(env))
+    placeholder = placeholder._replace(key=key, t=jnp.asarray(env.episode_length - 1, jnp.int32))
+    state = step(policy, placeholder)
+    if int(state.t) != 0:
+        raise RuntimeError("the env did not auto-reset the placeholder state")
+    return state
+
+
+def render_frames(env, policy_fn, steps: int, width: int, height: int, key, camera: str = "side",
+                  every: int = 1, exact_reset: bool = False):
+    """Run one episode of at most `steps` steps with action = policy_fn(obs) and draw it.
+
+    Returns (frames, episode_return, length): frames is a uint8 (T, height, width, 3) array of the first state,
+    every `every`-th step's state and the last state (T = length + 1 for every = 1). policy_fn maps a (107,)
+    observation to a (37,) action in [-1, 1]: a plain JAX function or a jax.tree_util.Partial holding parameters
+    (as load_policy returns). camera: a camera name of the model or "free". exact_reset: start from
+    jax.jit(env.reset)(key) instead of an auto-reset through the step function (see _first_state)."""
+    if steps < 1 or every < 1:
+        raise ValueError(f"steps and every must be >= 1, got {steps} and {every}")
+    if not isinstance(policy_fn, jax.tree_util.Partial):
+        policy_fn = jax.tree_util.Partial(policy_fn)
+    model, nq = env.mj_model, env.mj_model.nq
+    cam = _camera(model, camera)
+    step = _step_fn(env)
+    data = mujoco.MjData(model)
+    renderer = make_renderer(model, height, width)
+    frames = []
+
+    def draw(obs):  # obs = concat(qpos, qvel)
+        data.qpos[:], data.qvel[:] = obs[:nq], obs[nq:]
+        mujoco.mj_forward(model, data)
+        if isinstance(cam, mujoco.MjvCamera):
+            cam.lookat[:] = (data.qpos[0], data.qpos[1], 0.9)
+        renderer.update_scene(data, camera=cam)
+        frames.append(np.array(renderer.render(), np.uint8))
+
+    try:
+        state = _first_state(env, key, policy_fn, step, exact_reset)
+        draw(np.asarray(state.obs))
+        episode_return, length = 0.0, 0
+        for i in range(steps):
+            state = step(policy_fn, state)
+            length += 1
+            done = bool(state.terminated > 0) or bool(state.truncated > 0)
+            # final_obs is the state the step reached, before an auto-reset replaced data and obs.
+            episode_return = float(state.info["episode_return"] if done else state.episode_return)
+            if (i + 1) % every == 0 or done or i == steps - 1:
+                if float(state.info["nonfinite"]) > 0:
+                    print(f"warning: non-finite physics or action at step {length}; the episode ends there",
+                          file=sys.stderr)
+                else:
+                    draw(np.asarray(state.final_obs))
+            if done:
+                break
+    finally:
+        renderer.close()
+    return np.stack(frames), episode_return, length
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Policies
+# ----------------------------------------------------------------------------------------------------------------
+def _script_module(script):
+    if script not in SCRIPTS:
+        raise ValueError(f"the checkpoint was written by {script!r}, which tools/render.py does not know "
+                         f"(known: {', '.join(SCRIPTS)})")
+    return importlib.import_module(Path(script).stem)
+
+
+def make_policy(mod, args, actor_params, obs_norm, action_size: int = ACTION_SIZE):
+    """The deterministic evaluation action of `mod` (flowrl, snqf, sac or ppo) as a jax.tree_util.Partial
+    obs -> action; observations are normalised as the scripts do (simba.rsnorm_apply with args.obs_clip)."""
+    name = mod.__name__
+    if name in ("flowrl", "snqf"):  # flowrl.py / snqf.py make_train.evaluate with eval_deterministic: a^0 = 0
+        def action(actor, norm, obs):
+            a0 = jnp.zeros(obs.shape[:-1] + (action_size,))
+            return mod.flow_action(actor, simba.rsnorm_apply(norm, obs, clip=args.obs_clip), a0, args.flow_steps)
+    elif name == "sac":  # sac.py make_train.evaluate with eval_deterministic: noise = 0, i.e. tanh(mean)
+        def action(actor, norm, obs):
+            noise = jnp.zeros(obs.shape[:-1] + (action_size,))
+            return mod.sample_action(actor, simba.rsnorm_apply(norm, obs, clip=args.obs_clip), noise,
+                                     (args.log_std_min, args.log_std_max))[0]
+    elif name == "ppo":  # ppo.py make_train.evaluate with eval_deterministic: the mean (the env clips to [-1, 1])
+        def action(actor, norm, obs):
+            return simba.apply(actor, simba.rsnorm_apply(norm, obs, clip=args.obs_clip))
+    else:
+        raise ValueError(f"no evaluation action known for script {name!r} (known: {', '.join(SCRIPTS)})")
+    return jax.tree_util.Partial(action, actor_params, obs_norm)
+
+
+def _script_args(mod, saved: dict):
+    fields = {f.name for f in dataclasses.fields(mod.Args)}
+    unknown = sorted(set(saved) - fields)
+    if unknown:
+        print(f"warning: ignoring checkpoint args {mod.__name__}.py does not have: {', '.join(unknown)}",
+              file=sys.stderr)
+    return mod.Args(**{**{k: v for k, v in saved.items() if k in fields}, "resume": None})
+
+
+def _read_payload(path) -> dict:
+    try:
+        with open(path, "rb") as f:
+            payload = pickle.load(f)
+    except FileNotFoundError:
+        raise
+    except Exception as e:  # noqa: BLE001 - any unpickling failure means: not a checkpoint
+        raise ValueError(f"{path} is not a checkpoint.pkl of {', '.join(SCRIPTS)} ({type(e).__name__}: {e})") from e
+    if not isinstance(payload, dict) or not {"script", "args", "state"} <= set(payload):
+        raise ValueError(f"{path} is not a checkpoint.pkl of {', '.join(SCRIPTS)} (no 'script', 'args' and "
+                         "'state' in it)")
+    return payload
+
+
+_TEMPLATES = {}
+
+
+def train_state_template(mod, args, env):
+    """jax.eval_shape of the script's make_train(args, env).init: the TrainState's structure and shapes (traced,
+    not compiled; cached, as tracing the env's reset takes seconds)."""
+    key = (mod.__name__, repr(args), env)
+    if key not in _TEMPLATES:
+        _TEMPLATES[key] = jax.eval_shape(mod.make_train(args, env).init, jax.random.PRNGKey(0))
+    return _TEMPLATES[key]
+
+
+def load_policy(checkpoint_path, env: G1WindowEnv | None = None):
+    """(args, policy_fn) of a checkpoint: the script's Args and its deterministic evaluation policy (see
+    make_policy). `env` (built if None) only gives the TrainState template's shapes."""
+    payload = _read_payload(checkpoint_path)
+    mod = _script_module(payload["script"])
+    args = _script_args(mod, payload["args"])
+    env = make_env() if env is None else env
+    template = train_state_template(mod, args, env)
+    if type(template)._fields[:2] != ("learner", "obs_norm"):
+        raise ValueError(f"{mod.__name__}.TrainState no longer starts with (learner, obs_norm); update tools/render.py")
+    # Only the (learner, obs_norm) prefix of the saved leaves is used: the env state after them depends on the
+    # MJX backend (jax or warp) the run trained with.
+    head_leaves, treedef = jax.tree.flatten((template.learner, template.obs_norm))
+    saved = payload["state"]
+    if len(saved) < len(head_leaves):
+        raise ValueError(f"{checkpoint_path}: {len(saved)} state arrays, fewer than the {len(head_leaves)} of "
+                         f"{mod.__name__}'s learner and normaliser for its args")
+    for i, (want, got) in enumerate(zip(head_leaves, saved)):
+        if tuple(want.shape) != tuple(np.shape(got)):
+            raise ValueError(f"{checkpoint_path}: state array {i} has shape {np.shape(got)}, but "
+                             f"{mod.__name__} with the checkpoint's args expects {tuple(want.shape)}")
+    learner, obs_norm = jax.tree.unflatten(treedef, [jnp.asarray(x, w.dtype) for x, w in zip(saved, head_leaves)])
+    return args, make_policy(mod, args, learner.params["actor"], obs_norm)
+
+
+def random_policy(script: str, seed: int = 0):
+    """(args, policy_fn) with freshly initialised parameters of `script` (default Args, the script's init_params)
+    and a fresh normaliser."""
+    script = script if script.endswith(".py") else f"{script}.py"
+    mod = _script_module(script)
+    args = mod.Args()
+    params = mod.init_params(jax.random.fold_in(jax.random.PRNGKey(seed), 1), args, OBS_SIZE, ACTION_SIZE)
+    return args, make_policy(mod, args, params["actor"], simba.rsnorm_init(OBS_SIZE))
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Video files
+# ----------------------------------------------------------------------------------------------------------------
+def write_gif(path, frames, fps: float) -> None:
+    """An endlessly looping GIF (Pillow). Pillow merges identical consecutive frames into one longer frame."""
+    from PIL import Image
+
+    images = [Image.fromarray(np.asarray(f, np.uint8)) for f in frames]
+    images[0].save(path, save_all=True, append_images=images[1:], duration=max(10, round(1000 / fps)), loop=0)
+
+
+def write_video(path, frames, fps: float) -> None:
+    """.gif through Pillow; .mp4 (or another movie format) through imageio when it is installed."""
+    if str(path).lower().endswith(".gif"):
+        return write_gif(path, frames, fps)
+    try:
+        import imageio.v2 as imageio
+    except ImportError:
+        raise ValueError(f"writing {path} needs imageio (pip install imageio imageio-ffmpeg); "
+                         "or write a .gif") from None
+    imageio.mimwrite(path, list(frames), fps=fps)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Command line
+# ----------------------------------------------------------------------------------------------------------------
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("checkpoint", nargs="?", help="runs/<run>/checkpoint.pkl of flowrl.py, snqf.py, sac.py or ppo.py")
+    p.add_argument("--random-policy", metavar="SCRIPT", help="render fresh parameters of SCRIPT (flowrl, snqf, sac, "
+                   "ppo) instead of a checkpoint")
+    p.add_argument("--out", default="rollout.gif", help="output file: .gif (Pillow) or .mp4 (needs imageio)")
+    p.add_argument("--steps", type=int, default=300, help="at most this many env steps (50 per second)")
+    p.add_argument("--width", type=int, default=480)
+    p.add_argument("--height", type=int, default=360)
+    p.add_argument("--camera", default="side", help="a camera of the model ('side', 'cam_default') or 'free'")
+    p.add_argument("--fps", type=float, default=25.0, help="playback frame rate; frames are taken every "
+                   "round(50 / fps) steps so that the video plays in real time")
+    p.add_argument("--fast-reset", action="store_true", help="start the episode through the step function's "
+                   "auto-reset instead of env.reset: one compiled program fewer (about 25 s less on CPU), the same "
+                   "initial state up to float rounding")
+    p.add_argument("--seed", type=int, default=0, help="seed of the episode's initial state (and of --random-policy)")
+    ns = p.parse_args(argv)
+    if (ns.checkpoint is None) == (ns.random_policy is None):
+        p.error("give either a checkpoint or --random-policy SCRIPT")
+    if ns.steps < 1 or ns.width < 1 or ns.height < 1 or ns.fps <= 0:
+        p.error("--steps, --width, --height and --fps must be positive")
+    return ns
+
+
+def main(argv=None) -> int:
+    ns = parse_args(argv)
+    try:
+        env = make_env()
+        if ns.checkpoint:
+            args, policy = load_policy(ns.checkpoint, env)
+            what = f"{ns.checkpoint} ({type(args).__module__}.py)"
+        else:
+            args, policy = random_policy(ns.random_policy, ns.seed)
+            what = f"fresh {type(args).__module__}.py parameters (seed {ns.seed})"
+        control_hz = 1.0 / (env.mj_model.opt.timestep * FRAME_SKIP)
+        every = max(1, round(control_hz / ns.fps))
+        print(f"rendering {what} with MUJOCO_GL={os.environ.get('MUJOCO_GL')}, up to {ns.steps} steps", flush=True)
+        frames, ret, length = render_frames(env, policy, ns.steps, ns.width, ns.height,
+                                            jax.random.PRNGKey(ns.seed), camera=ns.camera, every=every,
+                                            exact_reset=not ns.fast_reset)
+        write_video(ns.out, frames, ns.fps)
+    except (ValueError, FileNotFoundError, RenderBackendError) as e:
+        print(f"render.py: {e}", file=sys.stderr)
+        return 1
+    ended = "episode ended" if length < ns.steps else "the --steps limit"
+    print(f"episode return {ret:.2f}, length {length} steps ({ended}); wrote {len(frames)} frames "
+          f"of {frames.shape[2]}x{frames.shape[1]} to {ns.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
