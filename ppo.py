@@ -533,7 +533,8 @@ def make_train(args: Args, env, eval_env=None) -> TrainFns:
         return state, metrics
 
     def evaluate(state: TrainState, key: jax.Array) -> dict:
-        """num_eval_envs episodes of at most eval_steps steps; only each env's first episode counts."""
+        """num_eval_envs episodes of at most eval_steps steps; only each env's first episode counts.
+        Steps until all of them have ended (or eval_steps)."""
         m = args.num_eval_envs
         k_reset, k_noise = jax.random.split(key)
         params, obs_norm = state.learner.params, state.obs_norm
@@ -553,7 +554,12 @@ def make_train(args: Args, env, eval_env=None) -> TrainFns:
         env_state = jax.vmap(eval_env.reset)(jax.random.split(k_reset, m))
         zeros = jnp.zeros(m)
         carry = (env_state, zeros, zeros, jnp.zeros(m, bool), jnp.zeros(m, bool))
-        _, ret, length, success, finished = jax.lax.scan(body, carry, jax.random.split(k_noise, eval_steps))[0]
+        keys = jax.random.split(k_noise, eval_steps)
+        # Stop once every env's first episode has ended: MJX steps are latency-bound at a few envs, and early
+        # in training episodes last tens of steps, not eval_steps.
+        _, (_, ret, length, success, finished) = jax.lax.while_loop(
+            lambda c: (c[0] < eval_steps) & ~jnp.all(c[1][-1]),
+            lambda c: (c[0] + 1, body(c[1], keys[c[0]])[0]), (jnp.zeros((), jnp.int32), carry))
         success = jnp.where(finished, success, ret >= SUCCESS_RETURN)  # rewards are >= 0 on g1-window-v0
         return dict(zip(EVAL_KEYS, (jnp.mean(ret), jnp.mean(length), jnp.mean(success.astype(jnp.float32)))))
 
@@ -572,7 +578,8 @@ def make_train(args: Args, env, eval_env=None) -> TrainFns:
 def save_checkpoint(path: str, args: Args, state: TrainState, seed_index: int, run_names: list, global_step: int):
     state = jax.tree.map(lambda x: np.asarray(x[seed_index]), jax.device_get(state))
     payload = {
-        "format": "ppo-g1-checkpoint-1", "args": dataclasses.asdict(args), "seed_index": seed_index,
+        "format": "ppo-g1-checkpoint-1", "script": os.path.basename(__file__), "args": dataclasses.asdict(args),
+        "seed_index": seed_index,
         "run_names": list(run_names), "global_step": int(global_step), "state": jax.tree.leaves(state),
     }
     tmp = f"{path}.tmp"
@@ -603,8 +610,12 @@ def load_checkpoints(path: str, template: TrainState):
 
 
 def check_resume_args(args: Args, saved: dict) -> None:
-    diff = [f"{_flag(k)} (checkpoint {saved[k]!r}, now {getattr(args, k)!r})"
-            for k in saved if k not in RESUMABLE_CHANGES and saved[k] != getattr(args, k)]
+    """Every field outside RESUMABLE_CHANGES must match; a field this script lacks (another script's
+    checkpoint) counts as a difference."""
+    missing = object()
+    diff = [f"{_flag(k)} (checkpoint {saved[k]!r}, now {getattr(args, k, 'absent')!r})"
+            for k in saved if k not in RESUMABLE_CHANGES and saved[k] != getattr(args, k, missing)]
+    diff += [f"{_flag(k)} (absent from the checkpoint)" for k in vars(args) if k not in saved]
     if diff:
         raise ValueError("--resume needs the checkpoint's arguments; these differ: " + ", ".join(diff))
 
@@ -658,7 +669,11 @@ def run(args: Args, env, eval_env=None, fns: TrainFns | None = None) -> int:
 
     if args.resume:
         with open(args.resume, "rb") as f:
-            check_resume_args(args, pickle.load(f)["args"])
+            payload = pickle.load(f)
+        if payload.get("script") != os.path.basename(__file__):
+            raise ValueError(f"--resume {args.resume} is a checkpoint of {payload.get('script')!r}, not of "
+                             f"{os.path.basename(__file__)!r}")
+        check_resume_args(args, payload["args"])
         state, saved = load_checkpoints(args.resume, jax.eval_shape(jax.vmap(fns.init), keys))
         run_names, global_step = saved["run_names"], saved["global_step"]
         print(f"resumed {', '.join(run_names)} at global step {global_step:,}")

@@ -81,12 +81,13 @@ class Args:
     """MJX implementation for g1_window_env.EnvConfig: "auto" (warp on GPU when installed, else jax), "jax", "warp" """
     total_timesteps: int = 2_000_000
     """env steps per seed, random warm-up included (the last chunk may overshoot by less than one chunk)"""
-    num_envs: int = 128
+    num_envs: int = 1024
     """parallel training envs per seed. Standard single-env SAC (one env, 1 update per env step, batch 256,
     as Haarnoja et al. and CleanRL): --num-envs 1 --updates-per-step 1 --batch-size 256"""
     updates_per_step: int = 16
     """gradient updates per batched env step; the update-to-data ratio is updates_per_step / num_envs
-    (reference: 1 / 1). Defaults give each transition 16 * 1024 / 128 = 128 sampled uses (reference: 256)"""
+    (reference: 1 / 1). Defaults give each transition 16 * 1024 / 1024 = 16 sampled uses (reference: 256);
+    they were chosen for wall-clock on one GPU (docs/BENCHMARKS.md section 4), not tuned for return"""
     batch_size: int = 1024
     """minibatch size of every update (reference: 256)"""
     steps_per_chunk: int = 50
@@ -135,7 +136,7 @@ class Args:
     """evaluation horizon in env steps; 0 means the env's episode length (1000 for g1-window-v0)"""
     eval_deterministic: bool = True
     """evaluate with the deterministic action tanh(mean); otherwise sample from the policy like training"""
-    checkpoint_every: int = 100_000
+    checkpoint_every: int = 500_000
     """write runs/<run_name>/checkpoint.pkl every this many env steps, and at the end"""
     save_buffer: bool = True
     """include the replay buffer in checkpoints (about 1 GB per seed at the defaults); without it a
@@ -537,7 +538,8 @@ def make_train(args: Args, env, eval_env=None) -> TrainFns:
         return state, metrics
 
     def evaluate(state: TrainState, key: jax.Array) -> dict:
-        """num_eval_envs episodes of at most eval_steps steps; only each env's first episode counts."""
+        """num_eval_envs episodes of at most eval_steps steps; only each env's first episode counts.
+        Steps until all of them have ended (or eval_steps)."""
         m = args.num_eval_envs
         k_reset, k_noise = jax.random.split(key)
         actor, obs_norm = state.learner.params["actor"], state.obs_norm
@@ -556,7 +558,12 @@ def make_train(args: Args, env, eval_env=None) -> TrainFns:
         env_state = jax.vmap(eval_env.reset)(jax.random.split(k_reset, m))
         zeros = jnp.zeros(m)
         carry = (env_state, zeros, zeros, jnp.zeros(m, bool), jnp.zeros(m, bool))
-        _, ret, length, success, finished = jax.lax.scan(body, carry, jax.random.split(k_noise, eval_steps))[0]
+        keys = jax.random.split(k_noise, eval_steps)
+        # Stop once every env's first episode has ended: MJX steps are latency-bound at a few envs, and early
+        # in training episodes last tens of steps, not eval_steps.
+        _, (_, ret, length, success, finished) = jax.lax.while_loop(
+            lambda c: (c[0] < eval_steps) & ~jnp.all(c[1][-1]),
+            lambda c: (c[0] + 1, body(c[1], keys[c[0]])[0]), (jnp.zeros((), jnp.int32), carry))
         success = jnp.where(finished, success, ret >= SUCCESS_RETURN)  # rewards are >= 0 on g1-window-v0
         return dict(zip(EVAL_KEYS, (jnp.mean(ret), jnp.mean(length), jnp.mean(success.astype(jnp.float32)))))
 
@@ -618,8 +625,12 @@ def load_checkpoints(path: str, template: TrainState):
 
 
 def check_resume_args(args: Args, saved: dict) -> None:
-    diff = [f"{_flag(k)} (checkpoint {saved[k]!r}, now {getattr(args, k)!r})"
-            for k in saved if k not in RESUMABLE_CHANGES and saved[k] != getattr(args, k)]
+    """Every field outside RESUMABLE_CHANGES must match; a field this script lacks (another script's
+    checkpoint) counts as a difference."""
+    missing = object()
+    diff = [f"{_flag(k)} (checkpoint {saved[k]!r}, now {getattr(args, k, 'absent')!r})"
+            for k in saved if k not in RESUMABLE_CHANGES and saved[k] != getattr(args, k, missing)]
+    diff += [f"{_flag(k)} (absent from the checkpoint)" for k in vars(args) if k not in saved]
     if diff:
         raise ValueError("--resume needs the checkpoint's arguments; these differ: " + ", ".join(diff))
 
@@ -675,7 +686,11 @@ def run(args: Args, env, eval_env=None, fns: TrainFns | None = None) -> int:
 
     if args.resume:
         with open(args.resume, "rb") as f:
-            check_resume_args(args, pickle.load(f)["args"])
+            payload = pickle.load(f)
+        if payload.get("script") != os.path.basename(__file__):
+            raise ValueError(f"--resume {args.resume} is a checkpoint of {payload.get('script')!r}, not of "
+                             f"{os.path.basename(__file__)!r}")
+        check_resume_args(args, payload["args"])
         state, saved, has_buffer = load_checkpoints(args.resume, jax.eval_shape(jax.vmap(fns.init), keys))
         run_names, global_step = saved["run_names"], saved["global_step"]
         print(f"resumed {', '.join(run_names)} at global step {global_step:,}")

@@ -117,8 +117,12 @@ def apply(params: dict, x: jax.Array) -> jax.Array:
 
 
 def init_ensemble(key, n: int, *args, **kwargs) -> dict:
-    """n independent copies stacked on a leading axis; member i is init(jax.random.split(key, n)[i], ...)."""
-    return jax.vmap(lambda k: init(k, *args, **kwargs))(jax.random.split(key, n))
+    """n independent copies stacked on a leading axis; member i is init(jax.random.split(key, n)[i], ...).
+
+    Built member by member rather than under jax.vmap: jax 0.10's CPU backend can deadlock on machines with
+    few cores when one jitted program runs several batched QRs, which the orthogonal initialiser uses."""
+    members = [init(k, *args, **kwargs) for k in jax.random.split(key, n)]
+    return jax.tree.map(lambda *m: jnp.stack(m), *members)
 
 
 def apply_ensemble(params: dict, x: jax.Array) -> jax.Array:

@@ -266,6 +266,14 @@ def test_resume_rejects_changed_args():
         flowrl.check_resume_args(flowrl.Args(batch_size=512), saved)
 
 
+def test_resume_rejects_another_scripts_args():
+    import sac
+    with pytest.raises(ValueError, match="--init-alpha .*now 'absent'"):  # a SAC field FlowRL lacks
+        flowrl.check_resume_args(flowrl.Args(), flowrl.dataclasses.asdict(sac.Args()))
+    with pytest.raises(ValueError, match="--expectile .*absent from the checkpoint"):
+        flowrl.check_resume_args(flowrl.Args(), flowrl.dataclasses.asdict(sac.Args(exp_name="flowrl")))
+
+
 # ------------------------------------------------------------------------------------ replay buffer
 
 def test_buffer_drops_nonfinite_rows_and_wraps():

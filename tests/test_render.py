@@ -49,7 +49,8 @@ def gl(env):
     try:
         render.make_renderer(env.mj_model, H, W).close()
     except render.RenderBackendError as e:
-        if any(ctypes.util.find_library(name) for name in ("OSMesa", "EGL_mesa", "EGL_nvidia")):
+        if os.environ.get("G1_REQUIRE_RENDER") or any(
+                ctypes.util.find_library(name) for name in ("OSMesa", "EGL_mesa", "EGL_nvidia")):
             raise
         pytest.skip(f"no headless OpenGL library: {e}")
 

@@ -1,0 +1,86 @@
+"""Gradient updates per second of flowrl.py, snqf.py and sac.py, without the environment.
+
+Times each script's own `update` (the function its training chunk calls) under a jitted lax.scan of
+`--scan` updates on minibatches gathered from a random on-device table, for several batch sizes. Used to
+choose num_envs x updates_per_step x batch_size for a wall-clock budget (docs/BENCHMARKS.md).
+
+    python benchmarks/update_bench.py --batch-sizes 1024 4096 16384
+"""
+
+import argparse
+import importlib
+import json
+import os
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import optax
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+OBS, ACT = 107, 37  # g1-window-v0
+
+
+def bench(name: str, batch_size: int, scan: int, repeats: int, rows: int = 65536, **overrides) -> dict:
+    mod = importlib.import_module(name)
+    args = mod.Args(batch_size=batch_size, **overrides)
+    tx = optax.flatten(optax.adam(args.learning_rate))
+    k_params, k_data, k_run = jax.random.split(jax.random.PRNGKey(0), 3)
+    params = mod.init_params(k_params, args, OBS, ACT)
+    learner = mod.Learner(params, {n: params[n] for n in mod.TARGET_NETWORKS}, {n: tx.init(p) for n, p in params.items()})
+    ks = jax.random.split(k_data, 4)
+    table = (jax.random.normal(ks[0], (rows, OBS)), jnp.tanh(jax.random.normal(ks[1], (rows, ACT))),
+             jax.random.uniform(ks[2], (rows,)), jax.random.normal(ks[3], (rows, OBS)), jnp.zeros(rows))
+
+    @jax.jit
+    def run(learner, key):
+        def body(learner, i):
+            k_batch, k_update = jax.random.split(jax.random.fold_in(key, i))
+            idx = jax.random.randint(k_batch, (batch_size,), 0, rows)
+            batch = jax.tree.map(lambda x: x[idx], table)
+            learner, m, pm = mod.update(args, tx, learner, batch, k_update, i % args.policy_frequency == 0)
+            return learner, m["losses/qf_loss"]
+        return jax.lax.scan(body, learner, jnp.arange(scan))
+
+    t0 = time.time()
+    learner, loss = run(learner, k_run)
+    loss.block_until_ready()
+    compile_s = time.time() - t0
+    t0 = time.time()
+    for r in range(repeats):
+        learner, loss = run(learner, jax.random.fold_in(k_run, r + 1))
+    loss.block_until_ready()
+    seconds = (time.time() - t0) / (repeats * scan)
+    return {"script": name, "batch_size": batch_size, **overrides, "compile_s": round(compile_s, 1),
+            "ms_per_update": round(1e3 * seconds, 3), "updates_per_s": round(1.0 / seconds, 1),
+            "samples_per_s": round(batch_size / seconds), "finite": bool(jnp.all(jnp.isfinite(loss)))}
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--scripts", nargs="+", default=["flowrl", "snqf", "sac"])
+    p.add_argument("--batch-sizes", nargs="+", type=int, default=[1024, 4096, 16384])
+    p.add_argument("--scan", type=int, default=64, help="updates per jitted call")
+    p.add_argument("--repeats", type=int, default=3, help="timed calls after the compiling one")
+    p.add_argument("--out", default=None, help="append one JSON line per result to this file")
+    a = p.parse_args()
+    print(f"jax {jax.__version__}, {jax.devices()[0].device_kind}", flush=True)
+    results = []
+    for name in a.scripts:
+        for b in a.batch_sizes:
+            r = bench(name, b, a.scan, a.repeats)
+            results.append(r)
+            print(json.dumps(r), flush=True)
+            if a.out:
+                with open(a.out, "a") as f:
+                    f.write(json.dumps({**r, "device": jax.devices()[0].device_kind, "jax": jax.__version__}) + "\n")
+    print(f"\n{'script':8} {'batch':>6} {'ms/update':>10} {'updates/s':>10} {'samples/s':>11} {'compile s':>9}")
+    for r in results:
+        print(f"{r['script']:8} {r['batch_size']:>6} {r['ms_per_update']:>10.3f} {r['updates_per_s']:>10.1f} "
+              f"{r['samples_per_s']:>11,} {r['compile_s']:>9.1f}")
+
+
+if __name__ == "__main__":
+    main()
