@@ -43,6 +43,9 @@ Shared implementation choices (identical in flowrl.py):
     updates are discarded, so a single compiled program steps the training envs (MJX compiles slowly).
     The delayed-update schedule is read off the scan indices, not the state, so lax.cond stays a real
     branch under vmap; hence steps_per_chunk * updates_per_step must be a multiple of policy_frequency.
+  * --num-devices: several seeds are split over local devices with jax.shard_map (each device runs its
+    seeds' whole chunk, no communication); one seed's training envs are split with sharding
+    annotations and XLA partitions the env step (`batched`). Results equal the one-device run's.
   * Non-finite guards: transitions with a non-finite obs/action/reward/next_obs are not written (they go
     to a scratch row) and are counted; an update that yields a non-finite loss or parameter is undone,
     its step and quantity recorded, and the Python loop stops (exit code 1) without checkpointing.
@@ -77,6 +80,9 @@ class Args:
     """seed of the first run; --num-seeds K trains seeds seed .. seed+K-1"""
     num_seeds: int = 1
     """seeds trained at once with jax.vmap (each logs and checkpoints to its own run dir)"""
+    num_devices: int = 1
+    """local devices to split the seeds over (0: all of them); --num-seeds must be a multiple of it. Each device
+    trains num_seeds / num_devices seeds, with its own envs, buffers and parameters (jax.shard_map)"""
     impl: str = "auto"
     """MJX implementation for g1_window_env.EnvConfig: "auto" (warp on GPU when installed, else jax), "jax", "warp" """
     total_timesteps: int = 2_000_000
@@ -147,7 +153,7 @@ class Args:
 
 
 # Fields a resumed run may change; every other field must match the checkpoint's.
-RESUMABLE_CHANGES = ("total_timesteps", "eval_every", "checkpoint_every", "save_buffer", "resume")
+RESUMABLE_CHANGES = ("num_devices", "total_timesteps", "eval_every", "checkpoint_every", "save_buffer", "resume")
 NETWORKS = {"simba": ("simba", "simba"), "plain": ("plain_critic", "plain_actor")}  # (critic kind, actor kind)
 EVAL_KEYS = ("eval/episodic_return", "eval/episodic_length", "eval/success_rate")
 
@@ -169,6 +175,17 @@ def validate_args(args: Args) -> None:
     for name in positive:
         value = getattr(args, name)
         need(isinstance(value, int) and value > 0, f"{_flag(name)} must be a positive integer, got {value!r}")
+    need(isinstance(args.num_devices, int) and 0 <= args.num_devices <= jax.local_device_count(),
+         f"--num-devices must lie in [0, {jax.local_device_count()}] (the local devices; 0: all), "
+         f"got {args.num_devices!r}")
+    if args.num_seeds > 1:
+        need(args.num_seeds % num_devices(args) == 0,
+             f"--num-seeds ({args.num_seeds}) must be a multiple of the number of devices ({num_devices(args)}): "
+             "every device trains the same number of seeds")
+    else:
+        need(args.num_envs % num_devices(args) == 0,
+             f"--num-envs ({args.num_envs}) must be a multiple of the number of devices ({num_devices(args)}): "
+             "with one seed, every device steps the same number of its envs")
     for name in ["learning_starts", "eval_max_steps"]:
         need(getattr(args, name) >= 0, f"{_flag(name)} must be >= 0, got {getattr(args, name)!r}")
     need(math.isfinite(args.learning_rate) and args.learning_rate > 0,
@@ -630,7 +647,8 @@ def check_resume_args(args: Args, saved: dict) -> None:
     missing = object()
     diff = [f"{_flag(k)} (checkpoint {saved[k]!r}, now {getattr(args, k, 'absent')!r})"
             for k in saved if k not in RESUMABLE_CHANGES and saved[k] != getattr(args, k, missing)]
-    diff += [f"{_flag(k)} (absent from the checkpoint)" for k in vars(args) if k not in saved]
+    diff += [f"{_flag(k)} (absent from the checkpoint)" for k in vars(args)
+             if k not in saved and k not in RESUMABLE_CHANGES]
     if diff:
         raise ValueError("--resume needs the checkpoint's arguments; these differ: " + ", ".join(diff))
 
@@ -649,22 +667,71 @@ def _nanmean(x) -> float:
     return float(np.mean(x[np.isfinite(x)])) if np.isfinite(x).any() else float("nan")
 
 
+def num_devices(args: Args) -> int:
+    """--num-devices resolved: 0 means every local device."""
+    return args.num_devices or jax.local_device_count()
+
+
+def seed_mesh(args: Args):
+    """A one-axis mesh of the first num_devices local devices: "seeds" with several seeds, "envs" with one;
+    None for one device."""
+    n = num_devices(args)
+    return None if n == 1 else jax.sharding.Mesh(np.array(jax.local_devices()[:n]),
+                                                 ("seeds",) if args.num_seeds > 1 else ("envs",))
+
+
+def state_shardings(tree, mesh):
+    """Where each leaf of `tree` lives: on a "seeds" mesh split along the leading seed axis; on an "envs"
+    mesh the training envs (env_state's axis 1, after the seed axis) split and everything else replicated."""
+    named = lambda *spec: jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(*spec))
+    if mesh.axis_names == ("seeds",):
+        return jax.tree.map(lambda _: named("seeds"), tree)
+    shardings = jax.tree.map(lambda _: named(), tree)
+    if hasattr(tree, "env_state"):
+        shardings = shardings._replace(env_state=jax.tree.map(lambda _: named(None, "envs"), tree.env_state))
+    return shardings
+
+
+def place_seeds(tree, mesh):
+    """Put `tree` (leading seed axis) on the mesh's devices as state_shardings says (no-op without a mesh)."""
+    return tree if mesh is None else jax.device_put(tree, state_shardings(tree, mesh))
+
+
 @functools.cache
-def batched(fns: TrainFns):
+def batched(fns: TrainFns, mesh=None):
     """init, chunk and evaluate over a leading seed axis, jitted (cached per make_train result). The Python
-    loop warms up through `chunk` (its first iterations act randomly): one compiled program steps the envs."""
+    loop warms up through `chunk` (its first iterations act randomly): one compiled program steps the envs.
+
+    With a "seeds" mesh, jax.shard_map gives every device the whole chunk (envs, buffer, updates) of its own
+    seeds, with no communication. With an "envs" mesh (one seed), the training envs are split over the devices
+    and the rest replicated; XLA partitions the env step (impl "jax" only). Results match one device."""
     donate = () if jax.default_backend() == "cpu" else (0,)  # donation halves the buffer's memory on GPU
     init_one = jax.jit(fns.init)
 
     def init(keys):  # seed by seed, not vmapped: see init_twins
-        return jax.tree.map(lambda *x: jnp.stack(x), *[init_one(k) for k in keys])
+        return place_seeds(jax.tree.map(lambda *x: jnp.stack(x), *[init_one(k) for k in keys]), mesh)
 
-    return init, jax.jit(over_seeds(fns.chunk), donate_argnums=donate), jax.jit(over_seeds(fns.evaluate))
+    def split(f):
+        if mesh is None:
+            return f
+        if mesh.axis_names == ("seeds",):  # check_vma off: loop carries start unsharded; nothing communicates
+            spec = jax.sharding.PartitionSpec("seeds")
+            return jax.shard_map(f, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
+
+        def g(*args):  # keep a returned state split like the input, so the next call reuses this program
+            out = f(*args)
+            if isinstance(out, tuple) and hasattr(out[0], "env_state"):
+                out = (jax.lax.with_sharding_constraint(out[0], state_shardings(out[0], mesh)),) + out[1:]
+            return out
+        return g
+
+    return (init, jax.jit(split(over_seeds(fns.chunk)), donate_argnums=donate),
+            jax.jit(split(over_seeds(fns.evaluate))))
 
 
 def over_seeds(f):
     """jax.vmap over the leading seed axis; with one seed, index it away instead. MJX's Warp backend
-    batches exactly one axis (the envs), so Warp runs one seed per process."""
+    batches exactly one axis (the envs), so Warp runs one seed per device."""
     def g(*args):
         if jax.tree.leaves(args)[0].shape[0] == 1:
             return jax.tree.map(lambda x: x[None], f(*jax.tree.map(lambda x: x[0], args)))
@@ -682,7 +749,8 @@ def run(args: Args, env, eval_env=None, fns: TrainFns | None = None) -> int:
     fns = make_train(args, env, eval_env) if fns is None else fns
     seeds = np.arange(args.seed, args.seed + args.num_seeds)
     keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds))
-    init, chunk, evaluate = batched(fns)
+    mesh = seed_mesh(args)
+    init, chunk, evaluate = batched(fns, mesh)
 
     if args.resume:
         with open(args.resume, "rb") as f:
@@ -692,6 +760,7 @@ def run(args: Args, env, eval_env=None, fns: TrainFns | None = None) -> int:
                              f"{os.path.basename(__file__)!r}")
         check_resume_args(args, payload["args"])
         state, saved, has_buffer = load_checkpoints(args.resume, jax.eval_shape(jax.vmap(fns.init), keys))
+        state = place_seeds(state, mesh)
         run_names, global_step = saved["run_names"], saved["global_step"]
         print(f"resumed {', '.join(run_names)} at global step {global_step:,}")
         if not has_buffer:  # refill it with random actions first; these steps count
@@ -745,7 +814,7 @@ def run(args: Args, env, eval_env=None, fns: TrainFns | None = None) -> int:
         if evaluated:
             eval_keys = jax.vmap(jax.random.fold_in)(jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds + 10**6)),
                                                      jnp.full(args.num_seeds, global_step, jnp.uint32))
-            eval_metrics = jax.device_get(evaluate(state, eval_keys))
+            eval_metrics = jax.device_get(evaluate(state, place_seeds(eval_keys, mesh)))
             while next_eval <= global_step:
                 next_eval += args.eval_every
         if fieldnames is None:
@@ -793,9 +862,13 @@ if __name__ == "__main__":
         sys.exit(f"{os.path.basename(__file__)}: {e}")
     from g1_window_env import EnvConfig, G1WindowEnv
 
-    env = G1WindowEnv(EnvConfig(impl=args.impl), num_envs=args.num_envs * args.num_seeds)
-    eval_env = G1WindowEnv(EnvConfig(impl=args.impl), num_envs=args.num_eval_envs * args.num_seeds)
-    if env.impl == "warp" and args.num_seeds > 1:  # see over_seeds
-        sys.exit(f"{os.path.basename(__file__)}: --num-seeds > 1 needs --impl jax (MJX's Warp backend batches "
-                 "only the env axis); run one process per seed with Warp")
+    seeds_per_device = max(1, args.num_seeds // num_devices(args))
+    env = G1WindowEnv(EnvConfig(impl=args.impl), num_envs=args.num_envs * seeds_per_device)
+    eval_env = G1WindowEnv(EnvConfig(impl=args.impl), num_envs=args.num_eval_envs * seeds_per_device)
+    if env.impl == "warp" and num_devices(args) > 1 and args.num_seeds == 1:
+        sys.exit(f"{os.path.basename(__file__)}: splitting one seed's envs over devices needs --impl jax (XLA "
+                 "cannot partition the Warp backend's kernels); with Warp, train one seed per device")
+    if env.impl == "warp" and seeds_per_device > 1:  # see over_seeds
+        sys.exit(f"{os.path.basename(__file__)}: more than one seed per device needs --impl jax (MJX's Warp "
+                 "backend batches only the env axis); with Warp use --num-devices equal to --num-seeds")
     sys.exit(run(args, env, eval_env))
