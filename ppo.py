@@ -99,8 +99,9 @@ class Args:
     """seeds trained at once with jax.vmap (each logs and checkpoints to its own run dir); more than one
     needs --impl jax (the Warp backend batches only the env axis)"""
     num_devices: int = 1
-    """local devices to split the seeds over (0: all of them); --num-seeds must be a multiple of it. Each device
-    trains num_seeds / num_devices seeds, with its own envs, buffers and parameters (jax.shard_map)"""
+    """local devices to split the work over (0: all of them). Several seeds: --num-seeds must be a multiple of it,
+    each device trains its own seeds (envs, buffers, parameters; jax.shard_map). One seed: its training envs
+    are split over the devices, the rest replicated (--num-envs a multiple of it; impl jax only)"""
     impl: str = "auto"
     """MJX implementation for g1_window_env.EnvConfig: "auto" (warp on GPU when installed, else jax), "jax", "warp" """
     total_timesteps: int = 50_000_000
