@@ -608,12 +608,14 @@ def save_checkpoint(path: str, args: Args, state: TrainState, seed_index: int, r
     os.replace(tmp, path)
 
 
-def load_checkpoints(path: str, template: TrainState):
-    """Load `path` and its sibling seeds' checkpoints; stack them on the template's structure (leading seed axis).
+def load_checkpoints(path: str, template: TrainState, first: dict | None = None):
+    """Load `path` (unless its payload is given as `first`) and its sibling seeds' checkpoints; stack them on the
+    template's structure (leading seed axis).
 
     Returns (state, payload of `path`)."""
-    with open(path, "rb") as f:
-        first = pickle.load(f)
+    if first is None:
+        with open(path, "rb") as f:
+            first = pickle.load(f)
     root = os.path.dirname(os.path.dirname(os.path.abspath(path)))
     payloads = []
     for i, name in enumerate(first["run_names"]):
@@ -743,7 +745,7 @@ def run(args: Args, env, eval_env=None, fns: TrainFns | None = None) -> int:
             raise ValueError(f"--resume {args.resume} is a checkpoint of {payload.get('script')!r}, not of "
                              f"{os.path.basename(__file__)!r}")
         check_resume_args(args, payload["args"])
-        state, saved = load_checkpoints(args.resume, jax.eval_shape(jax.vmap(fns.init), keys))
+        state, saved = load_checkpoints(args.resume, jax.eval_shape(jax.vmap(fns.init), keys), payload)
         state = place_seeds(state, mesh)
         run_names, global_step = saved["run_names"], saved["global_step"]
         print(f"resumed {', '.join(run_names)} at global step {global_step:,}")

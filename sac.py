@@ -223,21 +223,13 @@ def validate_args(args: Args) -> None:
 # Networks. Twin critics are one stacked parameter tree (simba.init_ensemble) evaluated under vmap.
 # ---------------------------------------------------------------------------------------------------
 
-def init_twins(key: jax.Array, *args, **kwargs) -> dict:
-    """simba.init_ensemble(key, 2, ...), built member by member (same values, by its contract). jax 0.10's CPU
-    backend can deadlock on machines with few cores when one jitted program runs several batched (vmapped) QRs,
-    which the orthogonal initialiser uses. For the same reason vmapped `init` builds seeds' networks one after
-    another (custom_vmap + lax.map) and `run` initialises seeds one at a time."""
-    members = [simba.init(k, *args, **kwargs) for k in jax.random.split(key, 2)]
-    return jax.tree.map(lambda *m: jnp.stack(m), *members)
-
-
 def init_params(key: jax.Array, args: Args, obs_size: int, action_size: int) -> dict:
     """SAC's parameters: the Gaussian actor (mean and log_std heads), twin critic Q and log_alpha."""
     critic_kind, actor_kind = NETWORKS[args.network]
     k_actor, k_critic = jax.random.split(key)
     net = dict(hidden=args.hidden, expansion=args.expansion)
-    critic = init_twins(k_critic, obs_size + action_size, 1, num_blocks=args.critic_blocks, kind=critic_kind, **net)
+    critic = simba.init_ensemble(k_critic, 2, obs_size + action_size, 1, num_blocks=args.critic_blocks,
+                                 kind=critic_kind, **net)
     return {
         "actor": simba.init(k_actor, obs_size, 2 * action_size, num_blocks=args.actor_blocks,
                             kind=actor_kind, **net),
@@ -459,7 +451,7 @@ def make_train(args: Args, env, eval_env=None) -> TrainFns:
                        {name: tx.init(p) for name, p in params.items()})
 
     @make_learner.def_vmap
-    def _(axis_size, in_batched, keys):  # vmapped over seeds: one seed after another (see init_twins)
+    def _(axis_size, in_batched, keys):  # vmapped over seeds: one seed after another (see simba.init_ensemble)
         learners = jax.lax.map(make_learner, keys)
         return learners, jax.tree.map(lambda _: True, learners)
 
@@ -617,12 +609,14 @@ def save_checkpoint(path: str, args: Args, state: TrainState, seed_index: int, r
     os.replace(tmp, path)
 
 
-def load_checkpoints(path: str, template: TrainState):
-    """Load `path` and its sibling seeds' checkpoints; stack them on the template's structure (leading seed axis).
+def load_checkpoints(path: str, template: TrainState, first: dict | None = None):
+    """Load `path` (unless its payload is given as `first`) and its sibling seeds' checkpoints; stack them on the
+    template's structure (leading seed axis).
 
     Returns (state, payload of `path`, buffer_restored)."""
-    with open(path, "rb") as f:
-        first = pickle.load(f)
+    if first is None:
+        with open(path, "rb") as f:
+            first = pickle.load(f)
     root = os.path.dirname(os.path.dirname(os.path.abspath(path)))
     payloads = []
     for i, name in enumerate(first["run_names"]):
@@ -709,7 +703,7 @@ def batched(fns: TrainFns, mesh=None):
     donate = () if jax.default_backend() == "cpu" else (0,)  # donation halves the buffer's memory on GPU
     init_one = jax.jit(fns.init)
 
-    def init(keys):  # seed by seed, not vmapped: see init_twins
+    def init(keys):  # seed by seed, not vmapped: see simba.init_ensemble
         return place_seeds(jax.tree.map(lambda *x: jnp.stack(x), *[init_one(k) for k in keys]), mesh)
 
     def split(f):
@@ -760,7 +754,7 @@ def run(args: Args, env, eval_env=None, fns: TrainFns | None = None) -> int:
             raise ValueError(f"--resume {args.resume} is a checkpoint of {payload.get('script')!r}, not of "
                              f"{os.path.basename(__file__)!r}")
         check_resume_args(args, payload["args"])
-        state, saved, has_buffer = load_checkpoints(args.resume, jax.eval_shape(jax.vmap(fns.init), keys))
+        state, saved, has_buffer = load_checkpoints(args.resume, jax.eval_shape(jax.vmap(fns.init), keys), payload)
         state = place_seeds(state, mesh)
         run_names, global_step = saved["run_names"], saved["global_step"]
         print(f"resumed {', '.join(run_names)} at global step {global_step:,}")

@@ -35,7 +35,7 @@ RANDOM_POLICY_MSE = 2 * (1 / 3 + 1 / 12)  # E||a - 0.5 s[:2]||^2 for a, s ~ U(-1
 def nets():
     """Small random networks (Q_beta* and the targets differ from the critic) and a fixed batch."""
     params = flowrl.init_params(jax.random.PRNGKey(0), NET_ARGS, OBS, ACT)
-    twins = lambda k: flowrl.init_twins(jax.random.PRNGKey(k), OBS + ACT, 1, hidden=H, num_blocks=3, expansion=2)
+    twins = lambda k: simba.init_ensemble(jax.random.PRNGKey(k), 2, OBS + ACT, 1, hidden=H, num_blocks=3, expansion=2)
     params["qbeta"] = twins(1)
     target = {"critic": twins(2), "qbeta": twins(3)}
     rng = np.random.default_rng(0)
@@ -210,14 +210,6 @@ def test_actor_loss_gradients_stop_at_the_weights(nets):
     # The actor gets gradient from both terms.
     g_actor = jax.grad(lambda a: actor_loss_jax(params, b, 0.1, actor=a)[0])(params["actor"])
     assert all(np.all(np.isfinite(g)) for g in jax.tree.leaves(g_actor))
-
-
-def test_init_twins_equals_init_ensemble():
-    kw = dict(hidden=H, num_blocks=2, expansion=2)
-    key = jax.random.PRNGKey(3)
-    for a, b in zip(jax.tree.leaves(flowrl.init_twins(key, OBS + ACT, 1, **kw)),
-                    jax.tree.leaves(simba.init_ensemble(key, 2, OBS + ACT, 1, **kw))):
-        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
 
 
 # ------------------------------------------------------------------------------------ arguments

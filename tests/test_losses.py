@@ -26,7 +26,7 @@ OBS, ACT, B, H, LAM = 4, 2, 8, 16, 0.1
 def setup():
     args = flowrl.Args(hidden=H, expansion=2)
     params = flowrl.init_params(jax.random.PRNGKey(0), args, OBS, ACT)
-    params["qbeta"] = flowrl.init_twins(jax.random.PRNGKey(1), OBS + ACT, 1, hidden=H, num_blocks=3, expansion=2)
+    params["qbeta"] = simba.init_ensemble(jax.random.PRNGKey(1), 2, OBS + ACT, 1, hidden=H, num_blocks=3, expansion=2)
     rng = np.random.default_rng(0)
     f32 = lambda x: np.asarray(x, np.float32)
     action = f32(rng.uniform(-0.99, 0.99, (B, ACT)))

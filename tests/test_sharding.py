@@ -29,14 +29,15 @@ SMALL = {"off": dict(num_envs=4, updates_per_step=2, batch_size=16, steps_per_ch
          "ppo": dict(num_envs=4, num_steps=4, num_minibatches=2, update_epochs=1, total_timesteps=96,
                      eval_every=48, checkpoint_every=48)}
 out = {}
-for name in NAMES:
-    mod = importlib.import_module(name)
-    args = mod.Args(num_seeds=4, hidden=16, expansion=1, num_eval_envs=2, eval_max_steps=12,
-                    **SMALL["ppo" if name == "ppo" else "off"])
-    env = ToyBandit(episode_length=6)
-    fns = mod.make_train(args, env)
-    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(4))
-    results = {}
+
+
+def params_of(state):
+    return state.learner.params if hasattr(state, "learner") else state.params
+
+
+def one_vs_four(mod, fns, args, keys):
+    """3 chunks and an evaluation on 1 and on 4 devices -> (largest differences, 4-device state, its chunk)."""
+    res = {}
     for devices in (1, 4):
         mesh = mod.seed_mesh(dataclasses.replace(args, num_devices=devices))
         init, chunk, evaluate = mod.batched(fns, mesh)
@@ -44,19 +45,28 @@ for name in NAMES:
         for _ in range(3):
             state, metrics = chunk(state)
         ev = evaluate(state, mod.place_seeds(keys, mesh))
-        leaf = jax.tree.leaves(state.learner.params if hasattr(state, "learner") else state.params)[0]
-        shards = [(str(s.device), s.data.shape) for s in leaf.addressable_shards]
-        split = all(len({str(s.device) for s in x.addressable_shards}) == devices
-                    and all(s.data.shape[0] == 4 // devices for s in x.addressable_shards)
-                    for x in jax.tree.leaves(state))
-        results[devices] = (jax.device_get(jax.tree.leaves(state.learner.params if hasattr(state, "learner")
-                                                           else state.params)),
-                            jax.device_get(metrics), jax.device_get(ev), shards, leaf.shape, split)
-    (p1, m1, e1, _, _, _), (p4, m4, e4, shards4, shape, split4) = results[1], results[4]
-    param_err = max(float(np.max(np.abs(a - b))) for a, b in zip(p1, p4))
-    metric_err = max(float(np.nanmax(np.abs(np.asarray(m1[k]) - np.asarray(m4[k])))) if np.isfinite(m1[k]).any()
-                     else 0.0 for k in m1)
-    eval_err = max(float(np.max(np.abs(e1[k] - e4[k]))) for k in e1)
+        res[devices] = (jax.device_get(jax.tree.leaves(params_of(state))), jax.device_get(metrics),
+                        jax.device_get(ev), state, chunk)
+    (p1, m1, e1, _, _), (p4, m4, e4, state4, chunk4) = res[1], res[4]
+    errors = dict(
+        param_err=max(float(np.max(np.abs(a - b))) for a, b in zip(p1, p4)),
+        metric_err=max(float(np.nanmax(np.abs(np.asarray(m1[k]) - np.asarray(m4[k]))))
+                       if np.isfinite(m1[k]).any() else 0.0 for k in m1),
+        eval_err=max(float(np.max(np.abs(e1[k] - e4[k]))) for k in e1))
+    return errors, state4, chunk4
+
+
+for name in NAMES:
+    mod = importlib.import_module(name)
+    args = mod.Args(num_seeds=4, hidden=16, expansion=1, num_eval_envs=2, eval_max_steps=12,
+                    **SMALL["ppo" if name == "ppo" else "off"])
+    env = ToyBandit(episode_length=6)
+    fns = mod.make_train(args, env)
+    errors, state, _ = one_vs_four(mod, fns, args, jax.vmap(jax.random.PRNGKey)(jnp.arange(4)))
+    leaf = jax.tree.leaves(params_of(state))[0]
+    shards4 = [(str(s.device), s.data.shape) for s in leaf.addressable_shards]
+    split4 = all(len({str(s.device) for s in x.addressable_shards}) == 4
+                 and all(s.data.shape[0] == 1 for s in x.addressable_shards) for x in jax.tree.leaves(state))
     # run(): the whole loop, 1 device against 4, same CSV rows but for timings.
     rows = {}
     for devices in (1, 4):
@@ -72,36 +82,20 @@ for name in NAMES:
                 if k in ("wall_time", "charts/SPS") or a[k] == b[k]:
                     continue
                 csv_err = max(csv_err, abs(float(a[k]) - float(b[k])))
-    out[name] = dict(param_err=param_err, metric_err=metric_err, eval_err=eval_err, csv_err=csv_err,
-                     shards=shards4, shape=list(shape), all_leaves_split=split4, runs=[len(r) for r in rows[4]])
+    out[name] = dict(**errors, csv_err=csv_err, shards=shards4, shape=list(leaf.shape), all_leaves_split=split4,
+                     runs=[len(r) for r in rows[4]])
 # One seed: the envs split over 4 devices ("envs" mesh), the rest replicated.
 for name in NAMES:
     mod = importlib.import_module(name)
     args = mod.Args(num_seeds=1, hidden=16, expansion=1, num_eval_envs=2, eval_max_steps=12,
                     **SMALL["ppo" if name == "ppo" else "off"])
     fns = mod.make_train(args, ToyBandit(episode_length=6))
-    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(1))
-    res = {}
-    for devices in (1, 4):
-        mesh = mod.seed_mesh(dataclasses.replace(args, num_devices=devices))
-        init, chunk, evaluate = mod.batched(fns, mesh)
-        state = init(keys)
-        for _ in range(3):
-            state, metrics = chunk(state)
-        ev = evaluate(state, mod.place_seeds(keys, mesh))
-        env_split = all(len(x.addressable_shards) == devices and
-                        all(sh.data.shape[1] == x.shape[1] // devices for sh in x.addressable_shards)
-                        for x in jax.tree.leaves(state.env_state))
-        params = state.learner.params if hasattr(state, "learner") else state.params
-        res[devices] = (jax.device_get(jax.tree.leaves(params)), jax.device_get(metrics), jax.device_get(ev),
-                        env_split, chunk._cache_size())
-    (p1, m1, e1, _, _), (p4, m4, e4, split4, compiles4) = res[1], res[4]
-    out[name + "_envs"] = dict(
-        param_err=max(float(np.max(np.abs(a - b))) for a, b in zip(p1, p4)),
-        metric_err=max(float(np.nanmax(np.abs(np.asarray(m1[k]) - np.asarray(m4[k]))))
-                       if np.isfinite(m1[k]).any() else 0.0 for k in m1),
-        eval_err=max(float(np.max(np.abs(e1[k] - e4[k]))) for k in e1), env_split=split4, compiles=compiles4,
-        mesh=list(mod.seed_mesh(dataclasses.replace(args, num_devices=4)).axis_names))
+    errors, state, chunk = one_vs_four(mod, fns, args, jax.vmap(jax.random.PRNGKey)(jnp.arange(1)))
+    env_split = all(len(x.addressable_shards) == 4 and
+                    all(sh.data.shape[1] == x.shape[1] // 4 for sh in x.addressable_shards)
+                    for x in jax.tree.leaves(state.env_state))
+    out[name + "_envs"] = dict(**errors, env_split=env_split, compiles=chunk._cache_size(),
+                               mesh=list(mod.seed_mesh(dataclasses.replace(args, num_devices=4)).axis_names))
 try:
     mod.validate_args(mod.Args(num_seeds=3, num_devices=4))
     out["multiple_error"] = None
