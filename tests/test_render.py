@@ -1,6 +1,7 @@
 """Tests for tools/render.py: the GL backend choice, a 3-step zero-action rollout drawn at 64x48 (one compiled
 step function shared by every test), the GIF writer, the command line's glue, load_policy on a tiny flowrl.py
-checkpoint written by flowrl.save_checkpoint, each script's deterministic action, and load_policy's errors."""
+checkpoint written by flowrl.save_checkpoint, each script's deterministic action, load_policy's errors, and
+policy files (--export-policy): small, the same actions as their checkpoint, checked shapes."""
 
 import ctypes.util
 import os
@@ -228,3 +229,94 @@ def test_load_policy_errors(tmp_path, env, tiny_checkpoint):
         pickle.dump({**payload, "state": payload["state"][:3]}, f)
     with pytest.raises(ValueError, match="fewer than"):
         render.load_policy(tmp_path / "short.pkl", env)
+
+
+# ------------------------------------------------------------------------------------------------ policy files
+
+@pytest.fixture(scope="module")
+def tiny_policy(env, tiny_checkpoint, tmp_path_factory):
+    """The policy file of tiny_checkpoint (export_policy; the template is cached, nothing compiled)."""
+    path = tmp_path_factory.mktemp("share") / "policy.pkl"
+    written = render.export_policy(tiny_checkpoint[0], path, env)
+    return path, written
+
+
+def test_export_policy(env, tiny_checkpoint, tiny_policy):
+    ckpt, params, obs_norm = tiny_checkpoint
+    path, written = tiny_policy
+    assert path.stat().st_size * 20 < ckpt.stat().st_size, (path.stat().st_size, ckpt.stat().st_size)
+    assert not Path(f"{path}.tmp").exists()
+    with open(path, "rb") as f:
+        policy = pickle.load(f)
+    with open(ckpt, "rb") as f:
+        payload = pickle.load(f)
+    assert policy["format"] == "g1-policy-1" and policy["script"] == "flowrl.py"
+    assert policy["args"] == payload["args"] and policy["global_step"] == 0 and policy["run_name"] == "run"
+    assert jax.tree.structure(policy["actor"]) == jax.tree.structure(params["actor"])
+    assert all(isinstance(x, np.ndarray) for x in jax.tree.leaves((policy["actor"], policy["obs_norm"])))
+    jax.tree.map(np.testing.assert_array_equal, policy["actor"], jax.tree.map(np.asarray, params["actor"]))
+    np.testing.assert_array_equal(policy["obs_norm"]["var"], obs_norm.var)
+    assert set(written) == set(policy)
+    # The policy file acts exactly as its checkpoint: same arrays, same dtypes, one compiled program for both.
+    args, from_file = render.load_policy(path, env)
+    _, from_ckpt = render.load_policy(ckpt, env)
+    assert isinstance(args, flowrl.Args) and args.hidden == 16 and args.resume is None
+    act = jax.jit(lambda policy_fn, obs: policy_fn(obs))
+    obs = 3.0 * jax.random.normal(jax.random.PRNGKey(5), (4, env.observation_size))
+    got, want = np.asarray(act(from_file, obs)), np.asarray(act(from_ckpt, obs))
+    assert got.shape == (4, env.action_size) and np.abs(want).max() > 1e-3
+    np.testing.assert_allclose(got, want, rtol=0, atol=0)
+
+
+def test_export_policy_errors(tmp_path, env, tiny_checkpoint, tiny_policy):
+    junk = tmp_path / "junk.pkl"
+    junk.write_bytes(b"not a pickle")
+    with pytest.raises(ValueError, match="junk.pkl is not a checkpoint"):
+        render.export_policy(junk, tmp_path / "out.pkl", env)
+    with open(tmp_path / "dict.pkl", "wb") as f:
+        pickle.dump({"weights": []}, f)
+    with pytest.raises(ValueError, match="not a checkpoint.*no 'script', 'args' and 'state'"):
+        render.export_policy(tmp_path / "dict.pkl", tmp_path / "out.pkl", env)
+    with pytest.raises(ValueError, match="is a policy file already"):
+        render.export_policy(tiny_policy[0], tmp_path / "out.pkl", env)
+    with pytest.raises(ValueError, match="is the checkpoint itself"):
+        render.export_policy(tiny_checkpoint[0], tiny_checkpoint[0], env)
+    assert not (tmp_path / "out.pkl").exists()
+
+
+def test_policy_file_errors(tmp_path, env, tiny_policy):
+    with open(tiny_policy[0], "rb") as f:
+        policy = pickle.load(f)
+
+    def load(**changes):
+        path = tmp_path / "bad.pkl"
+        with open(path, "wb") as f:
+            pickle.dump({k: v for k, v in {**policy, **changes}.items() if v is not None}, f)
+        return render.load_policy(path, env)
+
+    head = {**policy["actor"]["head"], "w": np.zeros((3, 3), np.float32)}
+    with pytest.raises(ValueError, match=r"bad.pkl: actor\['head'\]\['w'\] has shape \(3, 3\), but flowrl"):
+        load(actor={**policy["actor"], "head": head})
+    with pytest.raises(ValueError, match=r"actor does not have the arrays flowrl.*missing: \['proj'\]\['b'\]"):
+        load(actor={k: v for k, v in policy["actor"].items() if k != "proj"})
+    with pytest.raises(ValueError, match=r"obs_norm\['mean'\] has shape \(5,\)"):
+        load(obs_norm={**policy["obs_norm"], "mean": np.zeros(5, np.float32)})
+    with pytest.raises(ValueError, match="policy file without 'actor'"):
+        load(actor=None)
+    with pytest.raises(ValueError, match="'dqn.py'"):
+        load(script="dqn.py")
+
+
+def test_command_line_export(tmp_path, env, tiny_checkpoint, monkeypatch, capsys):
+    monkeypatch.setattr(render, "make_env", lambda: env)
+    out = tmp_path / "cli_policy.pkl"
+    assert render.main(["--export-policy", str(out), str(tiny_checkpoint[0])]) == 0
+    printed = capsys.readouterr().out
+    assert str(out) in printed and " MB)" in printed and "flowrl.py" in printed and "global step 0" in printed
+    with open(out, "rb") as f:
+        assert pickle.load(f)["format"] == "g1-policy-1"
+    assert render.main(["--export-policy", str(out), str(tmp_path / "missing.pkl")]) == 1
+    with pytest.raises(SystemExit):
+        render.parse_args(["--export-policy", str(out), "--random-policy", "flowrl"])
+    assert render._exporting(["--export-policy", "x"]) and render._exporting(["--export-policy=x"])
+    assert render._exporting(["ckpt.pkl", "--exp", "x"]) and not render._exporting(["--out", "x", "--", "-x"])

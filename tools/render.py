@@ -1,7 +1,9 @@
-"""Render one evaluation episode of a trained policy on g1-window-v0 as a GIF (or MP4).
+r"""Render one evaluation episode of a trained policy on g1-window-v0 as a GIF (or MP4).
 
     python tools/render.py runs/<run>/checkpoint.pkl --out rollout.gif [--steps 300] \
         [--width 480 --height 360] [--camera side|free|NAME] [--fps 25] [--seed 0]
+    python tools/render.py --export-policy policy.pkl runs/<run>/checkpoint.pkl  # the actor alone, to share
+    python tools/render.py policy.pkl --out rollout.gif                          # renders as the checkpoint
 
 `--random-policy flowrl|snqf|sac|ppo` (instead of a checkpoint) renders freshly initialised parameters of that
 script (seeded by --seed), for demos and for checking the renderer without a trained run.
@@ -12,6 +14,14 @@ the first two fields (`learner`, `obs_norm`) of the script's TrainState, whose s
 `jax.eval_shape` of the script's own `make_train(args, env).init` (nothing is compiled for that). The action is
 the deterministic one of each script's `evaluate`, always (whatever --eval-deterministic the run used):
 flowrl/snqf integrate the flow from a^0 = 0, sac takes tanh of the Gaussian mean, ppo the Gaussian mean.
+
+Policy files: a checkpoint.pkl is 0.5-1.5 GB (critics, optimiser states, replay buffer, env state); `--export-policy
+POLICY.pkl CHECKPOINT` writes (atomically) a pickle of what rendering needs, about 17 MB for flowrl/snqf/sac and
+4 MB for ppo, and exits without rendering (it needs no OpenGL: MUJOCO_GL=disable unless MUJOCO_GL is set):
+{"format": "g1-policy-1", "script", "args", "global_step", "run_name", "actor": learner.params["actor"] and
+"obs_norm": the normaliser's {"mean", "var", "count"}, all as numpy arrays}. load_policy and the command line take
+a policy file wherever they take a checkpoint; its arrays are checked against the same TrainState template (tree
+structure and shapes), and its actions are exactly those of the checkpoint it came from.
 
 Rollout: the MJX env (`g1_window_env.G1WindowEnv`, impl "jax", one env) starts from `env.reset` (jitted; with
 --fast-reset through the step function's auto-reset instead, one compiled program fewer) and is stepped by one
@@ -47,6 +57,7 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 SCRIPTS = ("flowrl.py", "snqf.py", "sac.py", "ppo.py")
+POLICY_FORMAT = "g1-policy-1"  # the "format" of a policy file written by --export-policy (export_policy)
 HEADLESS_BACKENDS = ("egl", "osmesa")
 
 
@@ -93,7 +104,15 @@ def backend_error(backend: str, failure: str) -> RenderBackendError:
                               f"({failure}). Install {hint}.")
 
 
-# Before mujoco is imported (g1_window_env and the scripts import it), which reads MUJOCO_GL once.
+def _exporting(argv) -> bool:
+    """--export-policy, or an abbreviation of it that argparse accepts, is among the command-line arguments."""
+    return any(len(opt) > 2 and "--export-policy".startswith(opt) for opt in (a.split("=")[0] for a in argv))
+
+
+# Before mujoco is imported (g1_window_env and the scripts import it), which reads MUJOCO_GL once. Exporting a
+# policy draws nothing, so it needs no OpenGL library at all.
+if __name__ == "__main__" and _exporting(sys.argv[1:]):
+    os.environ.setdefault("MUJOCO_GL", "disable")
 os.environ.setdefault("MUJOCO_GL", choose_gl_backend())
 try:
     import mujoco
@@ -294,17 +313,28 @@ def _script_args(mod, saved: dict):
     return mod.Args(**{**{k: v for k, v in saved.items() if k in fields}, "resume": None})
 
 
+def _is_policy_file(payload) -> bool:
+    return isinstance(payload, dict) and payload.get("format") == POLICY_FORMAT
+
+
 def _read_payload(path) -> dict:
+    """The unpickled dict of a checkpoint.pkl or of a policy file (see export_policy)."""
+    what = f"a checkpoint.pkl of {', '.join(SCRIPTS)} nor a policy file of tools/render.py --export-policy"
     try:
         with open(path, "rb") as f:
             payload = pickle.load(f)
     except FileNotFoundError:
         raise
     except Exception as e:  # noqa: BLE001 - any unpickling failure means: not a checkpoint
-        raise ValueError(f"{path} is not a checkpoint.pkl of {', '.join(SCRIPTS)} ({type(e).__name__}: {e})") from e
+        raise ValueError(f"{path} is not {what} ({type(e).__name__}: {e})") from e
+    if _is_policy_file(payload):
+        missing = [k for k in ("script", "args", "actor", "obs_norm") if k not in payload]
+        if missing:
+            raise ValueError(f"{path} is a {POLICY_FORMAT} policy file without {', '.join(map(repr, missing))}")
+        return payload
     if not isinstance(payload, dict) or not {"script", "args", "state"} <= set(payload):
-        raise ValueError(f"{path} is not a checkpoint.pkl of {', '.join(SCRIPTS)} (no 'script', 'args' and "
-                         "'state' in it)")
+        raise ValueError(f"{path} is not {what} (no 'script', 'args' and 'state' in it, and no "
+                         f"'format': {POLICY_FORMAT!r})")
     return payload
 
 
@@ -320,29 +350,100 @@ def train_state_template(mod, args, env):
     return _TEMPLATES[key]
 
 
-def load_policy(checkpoint_path, env: G1WindowEnv | None = None):
-    """(args, policy_fn) of a checkpoint: the script's Args and its deterministic evaluation policy (see
-    make_policy). `env` (built if None) only gives the TrainState template's shapes."""
-    payload = _read_payload(checkpoint_path)
+def _checked_tree(path, what: str, mod, want, got):
+    """`got` (a policy file's pytree of arrays) as jax arrays on the structure and dtypes of `want` (the
+    template's ShapeDtypeStructs); a ValueError naming the leaf when the key paths or a shape differ."""
+    keystr = jax.tree_util.keystr
+    want_leaves, treedef = jax.tree_util.tree_flatten_with_path(want)
+    got_leaves, _ = jax.tree_util.tree_flatten_with_path(got)
+    want_keys, got_keys = [keystr(k) for k, _ in want_leaves], [keystr(k) for k, _ in got_leaves]
+    if want_keys != got_keys:
+        missing = [k for k in want_keys if k not in got_keys]
+        extra = [k for k in got_keys if k not in want_keys]
+        raise ValueError(f"{path}: {what} does not have the arrays {mod.__name__} with the file's args expects "
+                         f"(missing: {', '.join(missing[:4]) or 'none'}; unexpected: {', '.join(extra[:4]) or 'none'}"
+                         f"{'; same keys, other order or containers' if not missing and not extra else ''})")
+    leaves = []
+    for (key, w), (_, g) in zip(want_leaves, got_leaves):
+        if np.asarray(g).dtype.kind not in "biuf":
+            raise ValueError(f"{path}: {what}{keystr(key)} is a {type(g).__name__}, not a numeric array")
+        if tuple(w.shape) != tuple(np.shape(g)):
+            raise ValueError(f"{path}: {what}{keystr(key)} has shape {np.shape(g)}, but {mod.__name__} with the "
+                             f"file's args expects {tuple(w.shape)}")
+        leaves.append(jnp.asarray(g, w.dtype))
+    return jax.tree.unflatten(treedef, leaves)
+
+
+def policy_parts(path, env: G1WindowEnv | None = None, payload: dict | None = None):
+    """(mod, args, actor_params, obs_norm) of a checkpoint.pkl or a policy file: the script's module, its Args,
+    learner.params["actor"] and the observation normaliser (a simba.RSNormState), as jax arrays with the dtypes
+    of the script's TrainState template, after checking the file's arrays against it. `env` (built if None) only
+    gives the template's shapes; `payload`: the file's contents when already read (_read_payload)."""
+    payload = _read_payload(path) if payload is None else payload
     mod = _script_module(payload["script"])
     args = _script_args(mod, payload["args"])
     env = make_env() if env is None else env
     template = train_state_template(mod, args, env)
     if type(template)._fields[:2] != ("learner", "obs_norm"):
         raise ValueError(f"{mod.__name__}.TrainState no longer starts with (learner, obs_norm); update tools/render.py")
+    if _is_policy_file(payload):
+        actor = _checked_tree(path, "actor", mod, template.learner.params["actor"], payload["actor"])
+        norm = _checked_tree(path, "obs_norm", mod, template.obs_norm._asdict(), payload["obs_norm"])
+        return mod, args, actor, type(template.obs_norm)(**norm)
     # Only the (learner, obs_norm) prefix of the saved leaves is used: the env state after them depends on the
     # MJX backend (jax or warp) the run trained with.
     head_leaves, treedef = jax.tree.flatten((template.learner, template.obs_norm))
     saved = payload["state"]
     if len(saved) < len(head_leaves):
-        raise ValueError(f"{checkpoint_path}: {len(saved)} state arrays, fewer than the {len(head_leaves)} of "
+        raise ValueError(f"{path}: {len(saved)} state arrays, fewer than the {len(head_leaves)} of "
                          f"{mod.__name__}'s learner and normaliser for its args")
     for i, (want, got) in enumerate(zip(head_leaves, saved)):
         if tuple(want.shape) != tuple(np.shape(got)):
-            raise ValueError(f"{checkpoint_path}: state array {i} has shape {np.shape(got)}, but "
+            raise ValueError(f"{path}: state array {i} has shape {np.shape(got)}, but "
                              f"{mod.__name__} with the checkpoint's args expects {tuple(want.shape)}")
     learner, obs_norm = jax.tree.unflatten(treedef, [jnp.asarray(x, w.dtype) for x, w in zip(saved, head_leaves)])
-    return args, make_policy(mod, args, learner.params["actor"], obs_norm)
+    return mod, args, learner.params["actor"], obs_norm
+
+
+def load_policy(path, env: G1WindowEnv | None = None):
+    """(args, policy_fn) of a checkpoint.pkl or a policy file (export_policy): the script's Args and its
+    deterministic evaluation policy (see make_policy). `env` (built if None) only gives the TrainState template's
+    shapes."""
+    mod, args, actor, obs_norm = policy_parts(path, env)
+    return args, make_policy(mod, args, actor, obs_norm)
+
+
+def export_policy(checkpoint_path, out_path, env: G1WindowEnv | None = None) -> dict:
+    """Write the policy file of a checkpoint.pkl to out_path (atomically: a .tmp file, then os.replace) and return
+    what it holds: {"format": "g1-policy-1", "script", "args", "global_step", "run_name", "actor" (the pytree of
+    learner.params["actor"]), "obs_norm" ({"mean", "var", "count"})}, arrays as numpy. Renders nothing."""
+    payload = _read_payload(checkpoint_path)
+    if _is_policy_file(payload):
+        raise ValueError(f"{checkpoint_path} is a policy file already ({POLICY_FORMAT}); --export-policy takes a "
+                         "checkpoint.pkl")
+    if os.path.exists(out_path) and os.path.samefile(checkpoint_path, out_path):
+        raise ValueError(f"{out_path} is the checkpoint itself; write the policy file elsewhere")
+    _, _, actor, obs_norm = policy_parts(checkpoint_path, env, payload)
+    names, index = payload.get("run_names"), payload.get("seed_index")
+    policy = {
+        "format": POLICY_FORMAT, "script": payload["script"], "args": payload["args"],
+        "global_step": payload.get("global_step"),
+        "run_name": names[index] if isinstance(names, (list, tuple)) and isinstance(index, int)
+        and 0 <= index < len(names) else None,
+        "actor": jax.tree.map(np.asarray, actor),
+        "obs_norm": {k: np.asarray(v) for k, v in obs_norm._asdict().items()},
+    }
+    tmp = f"{out_path}.tmp"
+    try:
+        with open(tmp, "wb") as f:
+            pickle.dump(policy, f, protocol=pickle.HIGHEST_PROTOCOL)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, out_path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+    return policy
 
 
 def random_policy(script: str, seed: int = 0):
@@ -383,8 +484,13 @@ def write_video(path, frames, fps: float) -> None:
 # ----------------------------------------------------------------------------------------------------------------
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                epilog="examples:\n" + __doc__.split("\n\n")[1],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("checkpoint", nargs="?", help="runs/<run>/checkpoint.pkl of flowrl.py, snqf.py, sac.py or ppo.py")
+    p.add_argument("checkpoint", nargs="?", help="runs/<run>/checkpoint.pkl of flowrl.py, snqf.py, sac.py or ppo.py, "
+                   "or a policy file written by --export-policy")
+    p.add_argument("--export-policy", metavar="POLICY.pkl", help="write the checkpoint's actor and observation "
+                   "normaliser to POLICY.pkl (about 17 MB, 4 MB for ppo; render it as a checkpoint) and exit without "
+                   "rendering; the other options are ignored")
     p.add_argument("--random-policy", metavar="SCRIPT", help="render fresh parameters of SCRIPT (flowrl, snqf, sac, "
                    "ppo) instead of a checkpoint")
     p.add_argument("--out", default="rollout.gif", help="output file: .gif (Pillow) or .mp4 (needs imageio)")
@@ -401,6 +507,8 @@ def parse_args(argv=None):
     ns = p.parse_args(argv)
     if (ns.checkpoint is None) == (ns.random_policy is None):
         p.error("give either a checkpoint or --random-policy SCRIPT")
+    if ns.export_policy and ns.random_policy:
+        p.error("--export-policy exports a checkpoint, not --random-policy")
     if ns.steps < 1 or ns.width < 1 or ns.height < 1 or ns.fps <= 0:
         p.error("--steps, --width, --height and --fps must be positive")
     return ns
@@ -410,6 +518,13 @@ def main(argv=None) -> int:
     ns = parse_args(argv)
     try:
         env = make_env()
+        if ns.export_policy:
+            policy = export_policy(ns.checkpoint, ns.export_policy, env)
+            run = f", run {policy['run_name']}" if policy["run_name"] else ""
+            step = f"{policy['global_step']:,}" if isinstance(policy["global_step"], int) else "unknown"
+            print(f"wrote {ns.export_policy} ({os.path.getsize(ns.export_policy) / 1e6:.3g} MB): the actor and "
+                  f"observation normaliser of {policy['script']}, global step {step}{run}")
+            return 0
         if ns.checkpoint:
             args, policy = load_policy(ns.checkpoint, env)
             what = f"{ns.checkpoint} ({type(args).__module__}.py)"
@@ -423,7 +538,7 @@ def main(argv=None) -> int:
                                             jax.random.PRNGKey(ns.seed), camera=ns.camera, every=every,
                                             exact_reset=not ns.fast_reset)
         write_video(ns.out, frames, ns.fps)
-    except (ValueError, FileNotFoundError, RenderBackendError) as e:
+    except (ValueError, OSError, RenderBackendError) as e:
         print(f"render.py: {e}", file=sys.stderr)
         return 1
     ended = "episode ended" if length < ns.steps else "the --steps limit"
