@@ -148,16 +148,21 @@ class Args:
     """evaluate with a^0 = 0 (deterministic); otherwise with sampled a^0 like training"""
     checkpoint_every: int = 500_000
     """write runs/<run_name>/checkpoint.pkl every this many env steps, and at the end"""
+    time_limit: float = 0.0
+    """stop once this many seconds have passed since the loop started (compilation included; 0: no limit),
+    after the chunk that crosses it and with a last evaluation and checkpoint, so that a job under a
+    wall-clock limit ends cleanly and --resume continues it; also a fixed wall-clock budget per run"""
     save_buffer: bool = True
     """include the replay buffer in checkpoints (about 1 GB per seed at the defaults); without it a
     resumed run refills the buffer with learning_starts random-action steps, which count as env steps"""
     resume: str | None = None
     """path of a checkpoint.pkl to continue from (same args; total_timesteps, eval_every,
-    checkpoint_every and save_buffer may change); appends to the same metrics.csv"""
+    checkpoint_every, time_limit and save_buffer may change); appends to the same metrics.csv"""
 
 
 # Fields a resumed run may change; every other field must match the checkpoint's.
-RESUMABLE_CHANGES = ("num_devices", "total_timesteps", "eval_every", "checkpoint_every", "save_buffer", "resume")
+RESUMABLE_CHANGES = ("num_devices", "total_timesteps", "eval_every", "checkpoint_every",
+                     "time_limit", "save_buffer", "resume")
 NETWORKS = {"simba": ("simba", "simba"), "plain": ("plain_critic", "plain_actor")}  # (critic kind, actor kind)
 EVAL_KEYS = ("eval/episodic_return", "eval/episodic_length", "eval/success_rate")
 
@@ -192,6 +197,8 @@ def validate_args(args: Args) -> None:
              "with one seed, every device steps the same number of its envs")
     for name in ["learning_starts", "eval_max_steps"]:
         need(getattr(args, name) >= 0, f"{_flag(name)} must be >= 0, got {getattr(args, name)!r}")
+    need(isinstance(args.time_limit, (int, float)) and math.isfinite(args.time_limit) and args.time_limit >= 0,
+         f"--time-limit must be a finite number of seconds >= 0 (0: no limit), got {args.time_limit!r}")
     need(math.isfinite(args.learning_rate) and args.learning_rate > 0,
          f"--learning-rate must be a positive finite number, got {args.learning_rate!r}")
     need(0.0 <= args.gamma <= 1.0, f"--gamma must lie in [0, 1], got {args.gamma!r}")
@@ -808,9 +815,10 @@ def run(args: Args, env, eval_env=None, fns: TrainFns | None = None) -> int:
     eval_metrics = {k: np.full(args.num_seeds, np.nan) for k in EVAL_KEYS}
     last_return = np.full(args.num_seeds, np.nan)
     timed_steps, timed_seconds, compiled = 0, 0.0, False
+    deadline, finished = (time.time() + args.time_limit if args.time_limit > 0 else math.inf), False
     start_step = global_step
 
-    while global_step < args.total_timesteps:
+    while not finished:
         t0 = time.time()
         state, metrics = chunk(state)
         metrics = jax.device_get(metrics)
@@ -822,7 +830,7 @@ def run(args: Args, env, eval_env=None, fns: TrainFns | None = None) -> int:
         sps = timed_steps / timed_seconds if timed_seconds > 0 else float("nan")
         metrics["charts/SPS"] = np.full(args.num_seeds, sps)
         error_step = np.asarray(state.error_step)
-        finished = global_step >= args.total_timesteps
+        finished = global_step >= args.total_timesteps or time.time() >= deadline
         evaluated = global_step >= next_eval or finished
         if evaluated:
             eval_keys = jax.vmap(jax.random.fold_in)(jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds + 10**6)),
@@ -863,6 +871,9 @@ def run(args: Args, env, eval_env=None, fns: TrainFns | None = None) -> int:
             last_good = ckpt_paths[0]
             while next_ckpt <= global_step:
                 next_ckpt += args.checkpoint_every
+    if global_step < args.total_timesteps:
+        print(f"--time-limit of {args.time_limit:g} s reached at global step {global_step:,} of "
+              f"{args.total_timesteps:,}; continue with --resume {ckpt_paths[0]}")
     print(f"done: {global_step - start_step:,} env steps per seed; runs in {', '.join(run_dirs)}")
     return 0
 

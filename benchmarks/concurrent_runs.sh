@@ -6,7 +6,9 @@
 #
 # Command k's log (MJX/Warp chatter filtered out) goes to OUTDIR/<script>_<k>.log; every runs/<run>/metrics.csv
 # written during the call is copied to OUTDIR/<run>.csv; OUTDIR/gpu.csv samples nvidia-smi every 5 s. SPS of
-# runs that share a GPU is the throughput of each under contention, not of a run alone.
+# runs that share a GPU is the throughput of each under contention, not of a run alone. Pass each script
+# --time-limit a little under SECONDS (the last evaluation and checkpoint take seconds to a minute at the
+# defaults) so that it ends with both instead of being killed by `timeout`.
 set -u
 limit=$1; out=$2; shift 2
 mkdir -p "$out"
