@@ -16,9 +16,9 @@ stamp=$(mktemp); trap 'rm -f "$stamp"' EXIT
 export XLA_PYTHON_CLIENT_PREALLOCATE=false  # several processes share the GPU's memory
 (while true; do nvidia-smi --query-gpu=timestamp,memory.used,utilization.gpu --format=csv,noheader >> "$out/gpu.csv"; sleep 5; done) &
 smi=$!
-pids=(); k=0
+pids=(); names=()
 for spec in "$@"; do
-  k=$((k + 1)); script=${spec%% *}; name=${script%.py}_$k
+  script=${spec%% *}; name=${script%.py}_$((${#names[@]} + 1)); names+=("$name")
   (timeout "$limit" python3 -u $spec 2>&1 | grep --line-buffered -v "iterations limit\|warn_overflow\|^Module\|UserWarning\|warnings.warn" > "$out/$name.log") &
   pids+=($!)
 done
@@ -27,8 +27,7 @@ kill $smi
 for csv in $(find runs -name metrics.csv -newer "$stamp" 2>/dev/null); do
   cp "$csv" "$out/$(basename "$(dirname "$csv")").csv"
 done
-k=0
-for spec in "$@"; do
-  k=$((k + 1)); script=${spec%% *}; name=${script%.py}_$k
+for i in "${!names[@]}"; do
+  name=${names[$i]}; spec=${@:$((i + 1)):1}
   echo "== $name ($spec): $(grep -c . "$out/$name.log") log lines; last:"; tail -3 "$out/$name.log"
 done

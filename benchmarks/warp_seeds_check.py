@@ -13,12 +13,14 @@ or later by more than ten times the flat runs' own difference, or ends other epi
 import argparse
 import sys
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from g1_window_env import EnvConfig, G1WindowEnv
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from g1_window_env import EnvConfig, G1WindowEnv  # noqa: E402
 
 p = argparse.ArgumentParser()
 p.add_argument("--seeds", type=int, default=2)
@@ -47,12 +49,12 @@ flat_fn = jax.jit(lambda k, a: rollout(jax.vmap(env.step), jax.vmap(env.reset)(k
 t0 = time.time()
 flat = jax.device_get(flat_fn(keys, actions))
 t1 = time.time()
-flat_again = jax.device_get(flat_fn(keys, actions))  # Warp's atomics may make two identical runs differ
 nest_step = jax.vmap(jax.vmap(env.step))
 nested = jax.jit(lambda k, a: rollout(nest_step, jax.vmap(jax.vmap(env.reset))(k), a))(
     keys.reshape(S, E, -1), actions.reshape(ns.steps, S, E, -1))
 nested = jax.tree.map(lambda x: x.reshape((ns.steps, S * E) + x.shape[3:]), jax.device_get(nested))
 t2 = time.time()
+flat_again = jax.device_get(flat_fn(keys, actions))  # Warp's atomics may make two identical runs differ
 base, diff = per_step(flat, flat_again), per_step(flat, nested)
 for name, b, d in zip(("obs", "reward", "done"), base, diff):
     print(f"{name:6s} max |flat - flat| per step: {np.array2string(b, precision=1)}")
