@@ -146,7 +146,7 @@ class Args:
     checkpoint_every: int = 500_000
     """write runs/<run_name>/checkpoint.pkl every this many env steps, and at the end"""
     time_limit: float = 0.0
-    """stop once this many seconds have passed since the loop started (compilation included; 0: no limit),
+    """stop once this many seconds have passed since the command started (env build, compilation included; 0: no limit),
     after the chunk that crosses it and with a last evaluation and checkpoint, so that a job under a
     wall-clock limit ends cleanly and --resume continues it; also a fixed wall-clock budget per run"""
     save_buffer: bool = True
@@ -732,8 +732,9 @@ def batched(fns: TrainFns, mesh=None):
 
 
 def over_seeds(f):
-    """jax.vmap over the leading seed axis; with one seed, index it away instead. MJX's Warp backend
-    batches exactly one axis (the envs), so Warp runs one seed per device."""
+    """jax.vmap over the leading seed axis; with one seed, index it away instead. Under two vmaps (seeds x
+    envs) MJX's Warp backend flattens both axes into one batch for its kernels; benchmarks/warp_seeds_check.py
+    checks that this gives the physics of one flat batch (docs/BENCHMARKS.md 4.4)."""
     def g(*args):
         if jax.tree.leaves(args)[0].shape[0] == 1:
             return jax.tree.map(lambda x: x[None], f(*jax.tree.map(lambda x: x[0], args)))
@@ -741,12 +742,14 @@ def over_seeds(f):
     return g
 
 
-def run(args: Args, env, eval_env=None, fns: TrainFns | None = None) -> int:
+def run(args: Args, env, eval_env=None, fns: TrainFns | None = None, started: float | None = None) -> int:
     """Train args.num_seeds seeds; returns the process exit code (1 after a non-finite update). charts/SPS
     counts env steps per second of chunk time only (no evaluation or checkpoints), from the second chunk on.
 
     `fns` may pass a make_train result to reuse its compiled code (tests); it must come from the same
-    env and args up to the loop-level fields (total_timesteps, eval/checkpoint cadence, resume)."""
+    env and args up to the loop-level fields (total_timesteps, eval/checkpoint cadence, resume). `started` is
+    the time.time() that --time-limit counts from (default: now); __main__ passes its own start, so that the
+    env build, checkpoint loading and compilation all count."""
     validate_args(args)
     fns = make_train(args, env, eval_env) if fns is None else fns
     seeds = np.arange(args.seed, args.seed + args.num_seeds)
@@ -797,7 +800,8 @@ def run(args: Args, env, eval_env=None, fns: TrainFns | None = None) -> int:
     eval_metrics = {k: np.full(args.num_seeds, np.nan) for k in EVAL_KEYS}
     last_return = np.full(args.num_seeds, np.nan)
     timed_steps, timed_seconds, compiled = 0, 0.0, False
-    deadline, finished = (time.time() + args.time_limit if args.time_limit > 0 else math.inf), False
+    started = time.time() if started is None else started
+    deadline, finished = (started + args.time_limit if args.time_limit > 0 else math.inf), False
     start_step = global_step
 
     while not finished:
@@ -861,6 +865,7 @@ def run(args: Args, env, eval_env=None, fns: TrainFns | None = None) -> int:
 
 
 if __name__ == "__main__":
+    started = time.time()
     args = tyro.cli(Args)
     try:
         validate_args(args)
@@ -873,8 +878,6 @@ if __name__ == "__main__":
     eval_env = G1WindowEnv(EnvConfig(impl=args.impl), num_envs=args.num_eval_envs * seeds_per_device)
     if env.impl == "warp" and num_devices(args) > 1 and args.num_seeds == 1:
         sys.exit(f"{os.path.basename(__file__)}: splitting one seed's envs over devices needs --impl jax (XLA "
-                 "cannot partition the Warp backend's kernels); with Warp, train one seed per device")
-    if env.impl == "warp" and seeds_per_device > 1:  # see over_seeds
-        sys.exit(f"{os.path.basename(__file__)}: more than one seed per device needs --impl jax (MJX's Warp "
-                 "backend batches only the env axis); with Warp use --num-devices equal to --num-seeds")
-    sys.exit(run(args, env, eval_env))
+                 "cannot partition the Warp backend's kernels); with Warp, give each device whole seeds "
+                 "(--num-seeds a multiple of --num-devices)")
+    sys.exit(run(args, env, eval_env, started=started))

@@ -438,10 +438,14 @@ def test_vmap_train_two_seeds():
 def test_g1_smoke_run_and_resume(tmp_path):
     """python flowrl.py on the G1 env (CPU, tiny settings, 2 seeds), then --resume to more steps.
 
-    The persistent compilation cache lets the resumed run reuse the first run's MJX compiles."""
+    The persistent compilation cache lets the resumed run reuse the first run's MJX compiles. XLA's CPU
+    optimisation level is lowered in both runs: the three big programs (chunk, evaluation, init) then compile in
+    127 s instead of 213 s on 2 cores, with the same logged returns, and this run is tiny."""
     pytest.importorskip("mujoco.mjx")
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "JAX_COMPILATION_CACHE_DIR": str(tmp_path / "jax_cache"),
-           "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"}
+           "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+           "XLA_FLAGS": (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0"
+                         " --xla_llvm_disable_expensive_passes=true").strip()}
     common = ["--num-envs", "2", "--num-seeds", "2", "--hidden", "32", "--expansion", "1", "--batch-size", "16",
               "--learning-starts", "16", "--updates-per-step", "1", "--steps-per-chunk", "8", "--buffer-size", "512",
               "--num-eval-envs", "2", "--eval-max-steps", "8", "--eval-every", "10000", "--checkpoint-every", "10000",

@@ -148,6 +148,20 @@ def test_cli_pngs_and_downsample(tmp_path):
     out2 = tmp_path / "plots2"
     assert plot.main([str(small / "*.csv"), "--out", str(out2)]) == 0
     assert (out2 / "eval_return.png").read_bytes()[:8] == PNG
+    out3 = tmp_path / "plots3"
+    assert plot.main([str(runs), "--out", str(out3), "--reference", "--num-points", "50", "--log-x"]) == 0
+    assert (out3 / "eval_return.png").read_bytes() != (out / "eval_return.png").read_bytes()
+
+
+def test_log_x_sets_only_the_step_axes():
+    plt = pytest.importorskip("matplotlib.pyplot")
+    fig, (a, b, c) = plt.subplots(1, 3)
+    plot._style(a, "step", "y", log_x=True)
+    plot._style(b, "minutes", "y", log_x=True)
+    plot._style(c, "step", "y")
+    assert (a.get_xscale(), b.get_xscale(), c.get_xscale()) == ("log", "linear", "linear")
+    assert "log" in a.get_xlabel()
+    plt.close(fig)
 
 
 def test_missing_or_empty_input(tmp_path):

@@ -400,10 +400,13 @@ SMOKE = ["--impl", "jax", "--num-envs", "2", "--num-steps", "4", "--num-minibatc
 
 def test_g1_smoke_run_checkpoint_and_resume(tmp_path):
     """Fresh run (2 iterations of 2 envs x 4 steps) and a resume by one iteration, whose compiled code comes from
-    the persistent compilation cache (no new MJX executables)."""
+    the persistent compilation cache (no new MJX executables). XLA's CPU optimisation level is lowered in both
+    runs (compile-bound; see test_flowrl's smoke run)."""
     cache = tmp_path / "cache"
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "JAX_COMPILATION_CACHE_DIR": str(cache),
-           "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"}
+           "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+           "XLA_FLAGS": (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0"
+                         " --xla_llvm_disable_expensive_passes=true").strip()}
 
     def launch(*extra):
         t0 = time.time()

@@ -116,7 +116,10 @@ def sharded(tmp_path_factory):
         for devices in (1, 4):
             (tmp / f"{name}_{devices}").mkdir()
     code = f"ROOT = {str(ROOT)!r}\nTMP = {str(tmp)!r}\nNAMES = {names!r}\n" + CHILD
-    env = {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": "--xla_force_host_platform_device_count=4"}
+    # Compile-bound: XLA's CPU optimisation level lowered as in the G1 smoke runs (test_flowrl).
+    flags = " --xla_force_host_platform_device_count=4 --xla_backend_optimization_level=0" \
+            " --xla_llvm_disable_expensive_passes=true"
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": (os.environ.get("XLA_FLAGS", "") + flags).strip()}
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=1200)
     assert out.returncode == 0, out.stderr[-4000:]
     line = [x for x in out.stdout.splitlines() if x.startswith("RESULT ")][-1]

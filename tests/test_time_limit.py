@@ -7,6 +7,7 @@ import dataclasses
 import importlib
 import os
 import pickle
+import time
 
 import pytest
 
@@ -28,11 +29,13 @@ def read_rows(path):
 def test_time_limit_stops_cleanly_and_resume_finishes(name, tmp_path, monkeypatch, capsys):
     mod = importlib.import_module(name)
     args = mod.Args(hidden=16, expansion=1, num_eval_envs=2, eval_max_steps=6, eval_every=10_000,
-                    checkpoint_every=10_000, time_limit=1e-9, **SMALL[name])
+                    checkpoint_every=10_000, time_limit=60.0, **SMALL[name])
     env = ToyBandit(episode_length=6)
     fns = mod.make_train(args, env)
     monkeypatch.chdir(tmp_path)
-    assert mod.run(args, env, env, fns) == 0
+    # The limit counts from `started` (__main__ passes its start, before the env build): an hour ago here, so
+    # 60 s are over after the first chunk although the toy run itself takes seconds.
+    assert mod.run(args, env, env, fns, started=time.time() - 3600) == 0
     out = capsys.readouterr().out
     (run_dir,) = (tmp_path / "runs").iterdir()
     rows = read_rows(run_dir / "metrics.csv")
@@ -43,7 +46,7 @@ def test_time_limit_stops_cleanly_and_resume_finishes(name, tmp_path, monkeypatc
     ckpt = run_dir / "checkpoint.pkl"
     with open(ckpt, "rb") as f:
         assert pickle.load(f)["global_step"] == chunk_steps
-    assert f"--time-limit of 1e-09 s reached at global step {chunk_steps:,} of {args.total_timesteps:,}" in out
+    assert f"--time-limit of 60 s reached at global step {chunk_steps:,} of {args.total_timesteps:,}" in out
     assert f"continue with --resume {os.path.join('runs', run_dir.name, 'checkpoint.pkl')}" in out
 
     # time_limit may change on resume; without a limit the run finishes.

@@ -1,7 +1,7 @@
 """Learning curves (PNG) from the metrics.csv files that flowrl.py, snqf.py, sac.py and ppo.py write,
 and small committable copies of those CSVs.
 
-    python tools/plot.py runs/ --out plots/ --reference
+    python tools/plot.py runs/ --out plots/ --reference [--log-x]
     python tools/plot.py downsample runs/flowrl__1__1765500000 --out docs/results/ --max-rows 200
 
 Inputs (both commands): run directories (runs/<exp_name>__<seed>__<unix time>/), metrics.csv paths,
@@ -225,11 +225,13 @@ def _curves(ax, groups, column, axis, colors, num_points):
     return drawn
 
 
-def _style(ax, axis, ylabel):
+def _style(ax, axis, ylabel, log_x=False):
     from matplotlib.ticker import EngFormatter
 
     if axis == "step":
-        ax.set_xlabel("env steps")
+        ax.set_xlabel("env steps (log scale)" if log_x else "env steps")
+        if log_x:  # PPO's 20M next to the off-policy methods' 2M
+            ax.set_xscale("log")
         ax.xaxis.set_major_formatter(EngFormatter(sep=""))  # 1.5M rather than 1.5e6
     else:
         ax.set_xlabel("wall-clock minutes since the run's first row")
@@ -250,8 +252,8 @@ def _reference(ax):
                     va="bottom")
 
 
-def plot(groups, out, num_points=200, reference=False):
-    """Write the figures into `out`; returns the paths written."""
+def plot(groups, out, num_points=200, reference=False, log_x=False):
+    """Write the figures into `out`; returns the paths written. log_x: env-step axes in log scale."""
     plt = _pyplot()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -265,7 +267,7 @@ def plot(groups, out, num_points=200, reference=False):
                 ax.set_ylim(-0.03, 1.03)
             if reference and column.endswith("episodic_return"):
                 _reference(ax)
-            _style(ax, axis, column)
+            _style(ax, axis, column, log_x)
             ax.set_title(f"{title} ({SPREAD})", fontsize=9)
             ax.legend(fontsize=8)
             fig.tight_layout()
@@ -282,7 +284,7 @@ def plot(groups, out, num_points=200, reference=False):
         fig, axes = plt.subplots(nrows, ncols, figsize=(4 * ncols, 3 * nrows), squeeze=False)
         for ax, term in zip(axes.flat, terms):
             _curves(ax, groups, term, "step", colors, num_points)
-            _style(ax, "step", "")
+            _style(ax, "step", "", log_x)
             ax.set_title(term.removeprefix("reward_terms/"), fontsize=9)
         for ax in axes.flat[len(terms):]:
             ax.set_visible(False)
@@ -329,6 +331,8 @@ def main(argv=None):
     parser.add_argument("--num-points", type=int, default=200,
                         help="points of the common grid the seeds are interpolated on")
     parser.add_argument("--reference", action="store_true", help="draw the source study's reported returns")
+    parser.add_argument("--log-x", action="store_true",
+                        help="env-step axes in log scale (e.g. PPO's 20M next to 2M off-policy runs)")
     args = parser.parse_args(argv)
     runs, names = [], set()
     for path in collect(args.inputs):
@@ -343,7 +347,7 @@ def main(argv=None):
         runs.append(run)
     groups = group_runs(runs)
     print("runs: " + ", ".join(f"{name} (n={len(rs)})" for name, rs in groups.items()))
-    for path in plot(groups, args.out, args.num_points, args.reference):
+    for path in plot(groups, args.out, args.num_points, args.reference, args.log_x):
         print(f"wrote {path}")
     return 0
 
