@@ -22,6 +22,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 
 import flowrl  # noqa: E402
 import simba  # noqa: E402
+from subprocess_env import FAST_COMPILE, cpu_env  # noqa: E402
 from toy_env import ToyBandit  # noqa: E402
 
 OBS, ACT, B, H = 4, 2, 8, 16  # the small shapes every loss test shares
@@ -247,7 +248,7 @@ def test_validate_args_accepts_defaults_and_reference_setup():
 
 def test_cli_rejects_bad_args_before_building_envs():
     out = subprocess.run([sys.executable, str(ROOT / "flowrl.py"), "--num-envs", "0"], capture_output=True,
-                         text=True, env={**os.environ, "JAX_PLATFORMS": "cpu"}, timeout=120)
+                         text=True, env=cpu_env(), timeout=120)
     assert out.returncode != 0 and "--num-envs must be a positive integer" in out.stderr
 
 
@@ -438,14 +439,10 @@ def test_vmap_train_two_seeds():
 def test_g1_smoke_run_and_resume(tmp_path):
     """python flowrl.py on the G1 env (CPU, tiny settings, 2 seeds), then --resume to more steps.
 
-    The persistent compilation cache lets the resumed run reuse the first run's MJX compiles. XLA's CPU
-    optimisation level is lowered in both runs: the three big programs (chunk, evaluation, init) then compile in
-    127 s instead of 213 s on 2 cores, with the same logged returns, and this run is tiny."""
+    The persistent compilation cache lets the resumed run reuse the first run's MJX compiles; both runs compile
+    at XLA's lowest CPU optimisation level (subprocess_env.FAST_COMPILE)."""
     pytest.importorskip("mujoco.mjx")
-    env = {**os.environ, "JAX_PLATFORMS": "cpu", "JAX_COMPILATION_CACHE_DIR": str(tmp_path / "jax_cache"),
-           "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
-           "XLA_FLAGS": (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0"
-                         " --xla_llvm_disable_expensive_passes=true").strip()}
+    env = cpu_env(FAST_COMPILE, cache=tmp_path / "jax_cache")
     common = ["--num-envs", "2", "--num-seeds", "2", "--hidden", "32", "--expansion", "1", "--batch-size", "16",
               "--learning-starts", "16", "--updates-per-step", "1", "--steps-per-chunk", "8", "--buffer-size", "512",
               "--num-eval-envs", "2", "--eval-max-steps", "8", "--eval-every", "10000", "--checkpoint-every", "10000",

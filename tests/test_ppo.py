@@ -24,6 +24,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 
 import ppo  # noqa: E402
 import simba  # noqa: E402
+from subprocess_env import FAST_COMPILE, cpu_env  # noqa: E402
 from toy_env import ToyBandit  # noqa: E402
 
 
@@ -241,7 +242,7 @@ def test_validate_args_accepts_defaults_and_names_both_sizes():
 
 def test_script_rejects_bad_arguments_before_building_the_env():
     r = subprocess.run([sys.executable, str(ROOT / "ppo.py"), "--num-minibatches", "7"], capture_output=True,
-                       text=True, timeout=120, env={**os.environ, "JAX_PLATFORMS": "cpu"})
+                       text=True, timeout=120, env=cpu_env())
     assert r.returncode != 0 and "--num-minibatches" in r.stderr and "Traceback" not in r.stderr
 
 
@@ -400,13 +401,10 @@ SMOKE = ["--impl", "jax", "--num-envs", "2", "--num-steps", "4", "--num-minibatc
 
 def test_g1_smoke_run_checkpoint_and_resume(tmp_path):
     """Fresh run (2 iterations of 2 envs x 4 steps) and a resume by one iteration, whose compiled code comes from
-    the persistent compilation cache (no new MJX executables). XLA's CPU optimisation level is lowered in both
-    runs (compile-bound; see test_flowrl's smoke run)."""
+    the persistent compilation cache (no new MJX executables). Both runs compile at XLA's lowest CPU
+    optimisation level (subprocess_env.FAST_COMPILE)."""
     cache = tmp_path / "cache"
-    env = {**os.environ, "JAX_PLATFORMS": "cpu", "JAX_COMPILATION_CACHE_DIR": str(cache),
-           "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
-           "XLA_FLAGS": (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0"
-                         " --xla_llvm_disable_expensive_passes=true").strip()}
+    env = cpu_env(FAST_COMPILE, cache=cache)
 
     def launch(*extra):
         t0 = time.time()

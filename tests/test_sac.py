@@ -24,6 +24,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 
 import sac  # noqa: E402
 import simba  # noqa: E402
+from subprocess_env import FAST_COMPILE, cpu_env  # noqa: E402
 from toy_env import ToyBandit  # noqa: E402
 
 OBS, ACT, B = 5, 3, 7  # the small shapes every loss test shares
@@ -351,7 +352,7 @@ def test_validate_args_accepts_defaults_and_the_single_env_setup():
 
 def test_script_rejects_bad_arguments_before_building_the_env():
     r = subprocess.run([sys.executable, str(ROOT / "sac.py"), "--gamma", "2"], capture_output=True, text=True,
-                       env={**os.environ, "JAX_PLATFORMS": "cpu"}, timeout=120)
+                       env=cpu_env(), timeout=120)
     assert r.returncode != 0 and "sac.py: --gamma must lie in [0, 1]" in r.stderr
 
 
@@ -523,15 +524,12 @@ SMOKE = ["--num-envs", "2", "--num-seeds", "2", "--hidden", "32", "--expansion",
 
 
 def test_g1_smoke_run_checkpoint_and_resume(tmp_path):
-    """python sac.py on the G1 env (CPU, tiny settings, 2 seeds), then --resume to more steps, which must take
-    take its big compiled programs (init, chunk, evaluate) from the persistent cache. XLA's CPU
-    optimisation level is lowered in both runs: it halves MJX's compile time and this run is tiny."""
+    """python sac.py on the G1 env (CPU, tiny settings, 2 seeds), then --resume to more steps, which must
+    take its big compiled programs (init, chunk, evaluate) from the persistent cache. Both runs
+    compile at XLA's lowest CPU optimisation level (subprocess_env.FAST_COMPILE)."""
     pytest.importorskip("mujoco.mjx")
     cache = tmp_path / "jax_cache"
-    env = {**os.environ, "JAX_PLATFORMS": "cpu", "JAX_COMPILATION_CACHE_DIR": str(cache),
-           "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
-           "XLA_FLAGS": (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0"
-                         " --xla_llvm_disable_expensive_passes=true").strip()}
+    env = cpu_env(FAST_COMPILE, cache=cache)
     script = [sys.executable, str(ROOT / "sac.py")]
 
     def launch(*extra):

@@ -8,7 +8,6 @@ write the same CSV rows (timings aside) either way.
 """
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -16,6 +15,9 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests"))
+
+from subprocess_env import FAST_COMPILE, cpu_env  # noqa: E402
 
 CHILD = r'''
 import csv, dataclasses, importlib, json, os, sys
@@ -116,10 +118,7 @@ def sharded(tmp_path_factory):
         for devices in (1, 4):
             (tmp / f"{name}_{devices}").mkdir()
     code = f"ROOT = {str(ROOT)!r}\nTMP = {str(tmp)!r}\nNAMES = {names!r}\n" + CHILD
-    # Compile-bound: XLA's CPU optimisation level lowered as in the G1 smoke runs (test_flowrl).
-    flags = " --xla_force_host_platform_device_count=4 --xla_backend_optimization_level=0" \
-            " --xla_llvm_disable_expensive_passes=true"
-    env = {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": (os.environ.get("XLA_FLAGS", "") + flags).strip()}
+    env = cpu_env("--xla_force_host_platform_device_count=4", FAST_COMPILE)  # compile-bound
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=1200)
     assert out.returncode == 0, out.stderr[-4000:]
     line = [x for x in out.stdout.splitlines() if x.startswith("RESULT ")][-1]

@@ -4,7 +4,6 @@ argument checks, and learning on the toy bandit through the real Python loop (CS
 import csv
 import difflib
 import math
-import os
 import shutil
 import subprocess
 import sys
@@ -21,6 +20,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 
 import snqf  # noqa: E402
 import simba  # noqa: E402
+from subprocess_env import cpu_env  # noqa: E402
 from toy_env import ToyBandit  # noqa: E402
 
 # `diff flowrl.py snqf.py` may change at most this many lines ('<' plus '>'). The algorithmic change
@@ -114,7 +114,7 @@ def test_validate_defaults_and_cli():
     snqf.validate_args(snqf.Args())
     snqf.validate_args(snqf.Args(num_envs=1, updates_per_step=1, batch_size=256))
     assert not hasattr(snqf.Args(), "expectile")
-    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    env = cpu_env()
     out = subprocess.run([sys.executable, str(ROOT / "snqf.py"), "--alpha", "-1"], capture_output=True, text=True,
                          env=env, timeout=120)
     assert out.returncode != 0 and "--alpha must be a positive finite number" in out.stderr
