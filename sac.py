@@ -562,7 +562,8 @@ def make_train(args: Args, env, eval_env=None) -> TrainFns:
         actor, obs_norm = state.learner.params["actor"], state.obs_norm
 
         def body(carry, k):
-            env_state, ret, length, success, finished = carry
+            env_leaves, ret, length, success, finished = carry
+            env_state = with_shared(env_leaves)
             noise = jnp.zeros((m, action_size)) if args.eval_deterministic else jax.random.normal(k, (m, action_size))
             action = sample_action(actor, normalize(obs_norm, env_state.obs), noise, log_std_bounds)[0]
             env_state = jax.vmap(eval_env.step)(env_state, action)
@@ -570,11 +571,15 @@ def make_train(args: Args, env, eval_env=None) -> TrainFns:
             done = (env_state.terminated + env_state.truncated) > 0
             ret = ret + jnp.where(live, env_state.reward, 0.0)
             success = jnp.where(live & done, env_state.info["success"] > 0, success)
-            return (env_state, ret, length + live, success, finished | done), None
+            return (split_shared(env_state)[0], ret, length + live, success, finished | done), None
 
         env_state = jax.vmap(eval_env.reset)(jax.random.split(k_reset, m))
+        # Under a vmap over seeds the loop's predicate differs per seed, so jax.lax.while_loop batches its whole
+        # carry; the buffers that MJX's Warp Data shares among envs must not gain a seed axis (vmap_mapped), so
+        # they stay out of the carry: scratch space and constants, which every step rewrites or only reads.
+        env_leaves, with_shared = split_shared(env_state)
         zeros = jnp.zeros(m)
-        carry = (env_state, zeros, zeros, jnp.zeros(m, bool), jnp.zeros(m, bool))
+        carry = (env_leaves, zeros, zeros, jnp.zeros(m, bool), jnp.zeros(m, bool))
         keys = jax.random.split(k_noise, eval_steps)
         # Stop once every env's first episode has ended: MJX steps are latency-bound at a few envs, and early
         # in training episodes last tens of steps, not eval_steps.
@@ -732,14 +737,43 @@ def batched(fns: TrainFns, mesh=None):
 
 
 def over_seeds(f):
-    """jax.vmap over the leading seed axis; with one seed, index it away instead. Under two vmaps (seeds x
-    envs) MJX's Warp backend flattens both axes into one batch for its kernels; benchmarks/warp_seeds_check.py
-    checks that this gives the physics of one flat batch (docs/BENCHMARKS.md 4.4)."""
+    """jax.vmap over the leading seed axis, which every leaf of the state carries; with one seed, index it away
+    instead. Under two vmaps (seeds x envs) MJX's Warp backend flattens both axes into one batch for its kernels;
+    benchmarks/warp_seeds_check.py checks that this gives the physics of one flat batch (docs/BENCHMARKS.md 4.4).
+    Warp's contact buffers, counters and index constants, shared by every env of that batch, are fields jax.vmap
+    never maps (see vmap_mapped): they go in as one copy (all seeds hold the same) and come back copied to every
+    seed."""
     def g(*args):
-        if jax.tree.leaves(args)[0].shape[0] == 1:
+        n = jax.tree.leaves(args)[0].shape[0]
+        if n == 1:
             return jax.tree.map(lambda x: x[None], f(*jax.tree.map(lambda x: x[0], args)))
-        return jax.vmap(f)(*args)
+        args = jax.tree.map(lambda x, mapped: x if mapped else x[0], args, vmap_mapped(args))
+        out = jax.vmap(f)(*args)
+        return jax.tree.map(lambda x, mapped: x if mapped else jnp.broadcast_to(x, (n,) + x.shape),
+                            out, vmap_mapped(out))
     return g
+
+
+def vmap_mapped(tree):
+    """Per leaf of `tree`: does jax.vmap give it a batch axis? False only for the fields of a vmappable type
+    that vmap leaves whole, such as the buffers mujoco.mjx's Warp Data shares among all envs of a batch
+    (mujoco.mjx.warp.types.DATA_NON_VMAP); jnp.stack would give those a seed axis that Warp rejects."""
+    tree = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), tree)
+    out = jax.eval_shape(jax.vmap(lambda _: jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), tree)),
+                         jnp.arange(2))
+    return jax.tree.map(lambda o, s: o.shape != s.shape, out, tree)
+
+
+def split_shared(tree):
+    """(the leaves of `tree` that jax.vmap maps, a function rebuilding `tree` from such leaves and the rest of
+    `tree` as it is now); see vmap_mapped."""
+    leaves, treedef = jax.tree.flatten(tree)
+    mapped = jax.tree.leaves(vmap_mapped(tree))
+
+    def rebuild(mapped_leaves):
+        it = iter(mapped_leaves)
+        return jax.tree.unflatten(treedef, [next(it) if k else x for x, k in zip(leaves, mapped)])
+    return [x for x, k in zip(leaves, mapped) if k], rebuild
 
 
 def run(args: Args, env, eval_env=None, fns: TrainFns | None = None, started: float | None = None) -> int:
