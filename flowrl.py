@@ -76,7 +76,7 @@ import optax
 import tyro
 
 import simba
-from g1_window_env import SUCCESS_RETURN
+from g1_window_env import SUCCESS_RETURN, split_shared, vmap_mapped
 
 
 @dataclass
@@ -798,7 +798,7 @@ def over_seeds(f):
     instead. Under two vmaps (seeds x envs) MJX's Warp backend flattens both axes into one batch for its kernels;
     benchmarks/warp_seeds_check.py checks that this gives the physics of one flat batch (docs/BENCHMARKS.md 4.4).
     Warp's contact buffers, counters and index constants, shared by every env of that batch, are fields jax.vmap
-    never maps (see vmap_mapped): they go in as one copy (all seeds hold the same) and come back copied to every
+    never maps (g1_window_env.vmap_mapped): they go in as one copy (all seeds hold the same) and come back copied to every
     seed."""
     def g(*args):
         n = jax.tree.leaves(args)[0].shape[0]
@@ -809,28 +809,6 @@ def over_seeds(f):
         return jax.tree.map(lambda x, mapped: x if mapped else jnp.broadcast_to(x, (n,) + x.shape),
                             out, vmap_mapped(out))
     return g
-
-
-def vmap_mapped(tree):
-    """Per leaf of `tree`: does jax.vmap give it a batch axis? False only for the fields of a vmappable type
-    that vmap leaves whole, such as the buffers mujoco.mjx's Warp Data shares among all envs of a batch
-    (mujoco.mjx.warp.types.DATA_NON_VMAP); jnp.stack would give those a seed axis that Warp rejects."""
-    tree = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), tree)
-    out = jax.eval_shape(jax.vmap(lambda _: jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), tree)),
-                         jnp.arange(2))
-    return jax.tree.map(lambda o, s: o.shape != s.shape, out, tree)
-
-
-def split_shared(tree):
-    """(the leaves of `tree` that jax.vmap maps, a function rebuilding `tree` from such leaves and the rest of
-    `tree` as it is now); see vmap_mapped."""
-    leaves, treedef = jax.tree.flatten(tree)
-    mapped = jax.tree.leaves(vmap_mapped(tree))
-
-    def rebuild(mapped_leaves):
-        it = iter(mapped_leaves)
-        return jax.tree.unflatten(treedef, [next(it) if k else x for x, k in zip(leaves, mapped)])
-    return [x for x, k in zip(leaves, mapped) if k], rebuild
 
 
 def run(args: Args, env, eval_env=None, fns: TrainFns | None = None, started: float | None = None) -> int:

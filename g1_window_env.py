@@ -428,6 +428,32 @@ class G1WindowEnv:
 
 
 # ----------------------------------------------------------------------------------------------
+# Batching env states over seeds: the fields jax.vmap never maps
+# ----------------------------------------------------------------------------------------------
+def vmap_mapped(tree):
+    """Per leaf of `tree`: does jax.vmap give it a batch axis? False only for the fields of a vmappable type
+    that vmap leaves whole, such as the buffers mujoco.mjx's Warp Data shares among all envs of a batch
+    (mujoco.mjx.warp.types.DATA_NON_VMAP); jnp.stack would give those a seed axis that Warp rejects. The
+    training scripts' over_seeds and evaluation use it to run several seeds in one process."""
+    tree = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), tree)
+    out = jax.eval_shape(jax.vmap(lambda _: jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), tree)),
+                         jnp.arange(2))
+    return jax.tree.map(lambda o, s: o.shape != s.shape, out, tree)
+
+
+def split_shared(tree):
+    """(the leaves of `tree` that jax.vmap maps, a function rebuilding `tree` from such leaves and the rest of
+    `tree` as it is now); see vmap_mapped."""
+    leaves, treedef = jax.tree.flatten(tree)
+    mapped = jax.tree.leaves(vmap_mapped(tree))
+
+    def rebuild(mapped_leaves):
+        it = iter(mapped_leaves)
+        return jax.tree.unflatten(treedef, [next(it) if k else x for x, k in zip(leaves, mapped)])
+    return [x for x, k in zip(leaves, mapped) if k], rebuild
+
+
+# ----------------------------------------------------------------------------------------------
 # Command line: random baseline and throughput benchmark
 # ----------------------------------------------------------------------------------------------
 @dataclasses.dataclass

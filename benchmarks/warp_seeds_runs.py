@@ -13,7 +13,6 @@ amplification without Warp, as a baseline. tests/test_shared_buffers.py checks t
 import argparse
 import csv
 import math
-import os
 import subprocess
 import sys
 import time

@@ -8,7 +8,6 @@ jax.lax.while_loop, which batches its whole carry once its predicate differs per
 give each seed's results of that seed alone (the one-seed path, which never vmaps over seeds).
 """
 
-import dataclasses
 import importlib
 import sys
 from pathlib import Path
@@ -21,6 +20,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
 
+from g1_window_env import split_shared, vmap_mapped  # noqa: E402
 from toy_env import Scratch, ToyBandit  # noqa: E402
 
 SMALL = {"off": dict(num_envs=4, updates_per_step=2, batch_size=16, steps_per_chunk=4, buffer_size=512,
@@ -32,13 +32,11 @@ def params_of(state):
     return state.learner.params if hasattr(state, "learner") else state.params
 
 
-@pytest.mark.parametrize("name", ["flowrl", "snqf", "sac", "ppo"])
-def test_vmap_mapped_finds_the_shared_buffer(name):
-    mod = importlib.import_module(name)
+def test_vmap_mapped_finds_the_shared_buffer():
     tree = {"a": jnp.zeros((3, 2)), "s": Scratch(jnp.zeros(3), jnp.arange(4.0))}
-    mapped = mod.vmap_mapped(tree)
+    mapped = vmap_mapped(tree)
     assert mapped["a"] is True and mapped["s"].own is True and mapped["s"].shared is False
-    leaves, rebuild = mod.split_shared(tree)
+    leaves, rebuild = split_shared(tree)
     assert [x.shape for x in leaves] == [(3, 2), (3,)]  # the shared buffer is left out
     again = rebuild([x + 1 for x in leaves])
     np.testing.assert_array_equal(again["s"].shared, np.arange(4.0))
