@@ -4,7 +4,8 @@
 #
 #   bash benchmarks/concurrent_runs.sh SECONDS OUTDIR "flowrl.py --seed 1 ..." "snqf.py --seed 1 ..."
 #
-# Command k's log (MJX/Warp chatter filtered out) goes to OUTDIR/<script>_<k>.log; every runs/<run>/metrics.csv
+# Command k's log (MJX/Warp chatter filtered out, first line "started <unix time>") goes to OUTDIR/<script>_<k>.log,
+# so start-to-first-row times can be read against metrics.csv's wall_time; every runs/<run>/metrics.csv
 # written during the call is copied to OUTDIR/<run>.csv; OUTDIR/gpu.csv samples nvidia-smi every 5 s. SPS of
 # runs that share a GPU is the throughput of each under contention, not of a run alone. Pass each script
 # --time-limit a little under SECONDS (the last evaluation and checkpoint take seconds to a minute at the
@@ -19,7 +20,7 @@ smi=$!
 pids=(); names=()
 for spec in "$@"; do
   script=${spec%% *}; name=${script%.py}_$((${#names[@]} + 1)); names+=("$name")
-  (timeout "$limit" python3 -u $spec 2>&1 | grep --line-buffered -v "iterations limit\|warn_overflow\|^Module\|UserWarning\|warnings.warn" > "$out/$name.log") &
+  (echo "started $(date +%s.%N)"; timeout "$limit" python3 -u $spec 2>&1 | grep --line-buffered -v "iterations limit\|warn_overflow\|^Module\|UserWarning\|warnings.warn") > "$out/$name.log" &
   pids+=($!)
 done
 wait "${pids[@]}"

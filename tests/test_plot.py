@@ -179,3 +179,21 @@ def test_missing_or_empty_input(tmp_path):
     proc = subprocess.run([sys.executable, str(ROOT / "tools" / "plot.py"), str(missing), "--out", str(tmp_path)],
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode != 0 and "no_such_run" in proc.stderr
+
+
+def test_budget_picks_the_last_evaluation_inside_the_budget(tmp_path, capsys):
+    # rows every 2.5 s at steps 1000, 2000, ...; evaluations on every 4th row (return = slope * step / 100)
+    steps = list(range(1000, 20001, 1000))
+    for seed, slope in [(1, 1.0), (2, 2.0)]:
+        write_run(tmp_path, f"flowrl__{seed}__1765500000", steps, slope=slope)
+    run = plot.load_run(tmp_path / "flowrl__1__1765500000")
+    # evaluated rows: i = 3, 7, 11, 15, 19 at 7.5, 17.5, 27.5, 37.5, 47.5 s after the first row
+    assert plot.at_budget(run, 30.0) == (27.5, 12000, 120.0, 0.0)
+    assert plot.at_budget(run, 17.5) == (17.5, 8000, 80.0, 0.0)
+    assert all(math.isnan(v) for v in plot.at_budget(run, 5.0))
+    assert plot.main(["budget", str(tmp_path), "--seconds", "30"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].endswith("eval return at 30 s |") and len(lines) == 5
+    assert lines[2] == "| flowrl__1__1765500000 | 1 | 5,000 | 28 | 12,000 | 120.0 |"
+    assert lines[3] == "| flowrl__2__1765500000 | 2 | 5,000 | 28 | 12,000 | 240.0 |"
+    assert lines[4] == "| **flowrl** (mean of 2) | | | | 12,000 | **180.0** |"

@@ -3,11 +3,12 @@ and small committable copies of those CSVs.
 
     python tools/plot.py runs/ --out plots/ --reference [--log-x]
     python tools/plot.py downsample runs/flowrl__1__1765500000 --out docs/results/ --max-rows 200
+    python tools/plot.py budget runs/ --seconds 200
 
 Inputs (both commands): run directories (runs/<exp_name>__<seed>__<unix time>/), metrics.csv paths,
 downsampled CSVs named <exp_name>__<seed>__<unix time>.csv, shell globs, or a parent directory
-(runs/, docs/results/) meaning every run below it. A first argument `downsample` selects that
-command; anything else plots.
+(runs/, docs/results/) meaning every run below it. A first argument `downsample` or `budget` selects
+that command; anything else plots.
 
 Plot: runs are grouped by exp_name (the run name's part before the first "__"). It writes
     eval_return.png            eval/episodic_return vs env steps
@@ -30,6 +31,11 @@ run's global_step increases strictly. --reference adds the source study's report
 Downsample: writes <out>/<run name>.csv with the same header, keeping every evaluation row, the
 first and last rows, and evenly spaced other rows up to --max-rows in all (more only if there are
 more evaluation rows than that). The plot command reads these like any metrics.csv.
+
+Budget: a Markdown table of each run's last evaluation within --seconds of its first CSV row (the same
+clock as eval_return_wallclock.png: it starts after the first chunk and its compilation, so runs whose
+compiles or kernel caches differ compare on training time alone), with the env steps reached by then
+and the run's steady env steps/s, one row per run and one per group (mean over its seeds).
 """
 
 import argparse
@@ -162,6 +168,33 @@ def downsample(rows, max_rows: int):
     if budget > 0:  # budget < len(others) here, so the rounded linspace picks distinct rows
         must.update(others[np.unique(np.round(np.linspace(0, len(others) - 1, budget)).astype(np.int64))].tolist())
     return [rows[i] for i in sorted(must)]
+
+
+def at_budget(run, seconds: float):
+    """(seconds since the first row, global_step, eval return, eval success rate) of the run's last
+    evaluation at most `seconds` after its first CSV row; NaNs if there is none by then."""
+    elapsed = run["wall_time"] - run["wall_time"][0]
+    ok = np.isfinite(run["eval/episodic_return"]) & (elapsed <= seconds)
+    if not ok.any():
+        return (math.nan,) * 4
+    i = np.flatnonzero(ok)[-1]
+    return elapsed[i], run["global_step"][i], run["eval/episodic_return"][i], run["eval/success_rate"][i]
+
+
+def budget_table(groups, seconds: float) -> str:
+    """Markdown: per run its steady env steps/s (last charts/SPS) and at_budget; per group of several, the means."""
+    lines = [f"| run | seed | env steps/s | evaluated at (s after first row) | env steps | eval return at {seconds:g} s |",
+             "| --- | ---: | ---: | ---: | ---: | ---: |"]
+    for name, runs in groups.items():
+        results = [at_budget(run, seconds) for run in runs]
+        for run, (t, step, ret, _) in zip(runs, results):
+            sps = run["charts/SPS"][np.isfinite(run["charts/SPS"])]
+            lines.append(f"| {run['run_name']} | {run['seed']} | {sps[-1] if sps.size else math.nan:,.0f} | {t:.0f} "
+                         f"| {step:,.0f} | {ret:.1f} |")
+        if len(runs) > 1:
+            step, ret = (np.nanmean([r[k] for r in results]) for k in (1, 2))
+            lines.append(f"| **{name}** (mean of {len(runs)}) | | | | {step:,.0f} | **{ret:.1f}** |")
+    return "\n".join(lines)
 
 
 def collect(inputs):
@@ -323,8 +356,19 @@ def main(argv=None):
             print(f"{dest}: {len(kept)} of {len(rows)} rows")
         return 0
 
+    if argv[:1] == ["budget"]:
+        parser = argparse.ArgumentParser(prog="plot.py budget",
+                                         description="Evaluation return at a training-time budget (Markdown table).")
+        parser.add_argument("inputs", nargs="+",
+                            help="run dirs, metrics.csv paths, downsampled CSVs, globs or a parent dir")
+        parser.add_argument("--seconds", type=float, required=True,
+                            help="budget in seconds after each run's first CSV row")
+        args = parser.parse_args(argv[1:])
+        print(budget_table(group_runs(_load_all(args.inputs)), args.seconds))
+        return 0
+
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                     epilog="`plot.py downsample -h` for the downsample command.")
+                                     epilog="`plot.py downsample -h` and `plot.py budget -h` for the other commands.")
     parser.add_argument("inputs", nargs="+",
                         help="run dirs, metrics.csv paths, downsampled CSVs, globs or a parent dir")
     parser.add_argument("--out", default="plots", help="directory for the PNG files")
@@ -334,8 +378,16 @@ def main(argv=None):
     parser.add_argument("--log-x", action="store_true",
                         help="env-step axes in log scale (e.g. PPO's 20M next to 2M off-policy runs)")
     args = parser.parse_args(argv)
+    groups = group_runs(_load_all(args.inputs))
+    print("runs: " + ", ".join(f"{name} (n={len(rs)})" for name, rs in groups.items()))
+    for path in plot(groups, args.out, args.num_points, args.reference, args.log_x):
+        print(f"wrote {path}")
+    return 0
+
+
+def _load_all(inputs):
     runs, names = [], set()
-    for path in collect(args.inputs):
+    for path in collect(inputs):
         try:
             run = load_run(path)
         except ValueError as e:
@@ -345,11 +397,7 @@ def main(argv=None):
             continue
         names.add(run["run_name"])
         runs.append(run)
-    groups = group_runs(runs)
-    print("runs: " + ", ".join(f"{name} (n={len(rs)})" for name, rs in groups.items()))
-    for path in plot(groups, args.out, args.num_points, args.reference, args.log_x):
-        print(f"wrote {path}")
-    return 0
+    return runs
 
 
 if __name__ == "__main__":
