@@ -197,3 +197,6 @@ def test_budget_picks_the_last_evaluation_inside_the_budget(tmp_path, capsys):
     assert lines[2] == "| flowrl__1__1765500000 | 1 | 5,000 | 28 | 12,000 | 120.0 |"
     assert lines[3] == "| flowrl__2__1765500000 | 2 | 5,000 | 28 | 12,000 | 240.0 |"
     assert lines[4] == "| **flowrl** (mean of 2) | | | | 12,000 | **180.0** |"
+    with pytest.raises(SystemExit):
+        plot.main(["budget", str(tmp_path), "--seconds", "0"])
+    assert "--seconds must be a positive number of seconds, got 0" in capsys.readouterr().err

@@ -5,7 +5,7 @@ and small committable copies of those CSVs.
     python tools/plot.py downsample runs/flowrl__1__1765500000 --out docs/results/ --max-rows 200
     python tools/plot.py budget runs/ --seconds 200
 
-Inputs (both commands): run directories (runs/<exp_name>__<seed>__<unix time>/), metrics.csv paths,
+Inputs (every command): run directories (runs/<exp_name>__<seed>__<unix time>/), metrics.csv paths,
 downsampled CSVs named <exp_name>__<seed>__<unix time>.csv, shell globs, or a parent directory
 (runs/, docs/results/) meaning every run below it. A first argument `downsample` or `budget` selects
 that command; anything else plots.
@@ -34,8 +34,9 @@ more evaluation rows than that). The plot command reads these like any metrics.c
 
 Budget: a Markdown table of each run's last evaluation within --seconds of its first CSV row (the same
 clock as eval_return_wallclock.png: it starts after the first chunk and its compilation, so runs whose
-compiles or kernel caches differ compare on training time alone), with the env steps reached by then
-and the run's steady env steps/s, one row per run and one per group (mean over its seeds).
+compiles or kernel caches differ compare on training time alone; it includes any downtime before a
+resume), with the env steps reached by then and the run's steady env steps/s, one row per run and one
+per group (mean over its seeds).
 """
 
 import argparse
@@ -173,12 +174,14 @@ def downsample(rows, max_rows: int):
 def at_budget(run, seconds: float):
     """(seconds since the first row, global_step, eval return, eval success rate) of the run's last
     evaluation at most `seconds` after its first CSV row; NaNs if there is none by then."""
-    elapsed = run["wall_time"] - run["wall_time"][0]
-    ok = np.isfinite(run["eval/episodic_return"]) & (elapsed <= seconds)
+    blank = np.full_like(run["global_step"], math.nan)
+    elapsed = run.get("wall_time", blank) - run.get("wall_time", blank)[0]
+    returns, success = run.get("eval/episodic_return", blank), run.get("eval/success_rate", blank)
+    ok = np.isfinite(returns) & (elapsed <= seconds)
     if not ok.any():
         return (math.nan,) * 4
     i = np.flatnonzero(ok)[-1]
-    return elapsed[i], run["global_step"][i], run["eval/episodic_return"][i], run["eval/success_rate"][i]
+    return elapsed[i], run["global_step"][i], returns[i], success[i]
 
 
 def budget_table(groups, seconds: float) -> str:
@@ -188,7 +191,8 @@ def budget_table(groups, seconds: float) -> str:
     for name, runs in groups.items():
         results = [at_budget(run, seconds) for run in runs]
         for run, (t, step, ret, _) in zip(runs, results):
-            sps = run["charts/SPS"][np.isfinite(run["charts/SPS"])]
+            sps = run.get("charts/SPS", np.array([]))
+            sps = sps[np.isfinite(sps)]
             lines.append(f"| {run['run_name']} | {run['seed']} | {sps[-1] if sps.size else math.nan:,.0f} | {t:.0f} "
                          f"| {step:,.0f} | {ret:.1f} |")
         if len(runs) > 1:
@@ -364,6 +368,8 @@ def main(argv=None):
         parser.add_argument("--seconds", type=float, required=True,
                             help="budget in seconds after each run's first CSV row")
         args = parser.parse_args(argv[1:])
+        if not (math.isfinite(args.seconds) and args.seconds > 0):
+            parser.error(f"--seconds must be a positive number of seconds, got {args.seconds:g}")
         print(budget_table(group_runs(_load_all(args.inputs)), args.seconds))
         return 0
 
