@@ -732,8 +732,8 @@ def over_seeds(f):
     instead. Under two vmaps (seeds x envs) MJX's Warp backend flattens both axes into one batch for its kernels;
     benchmarks/warp_seeds_check.py checks that this gives the physics of one flat batch (docs/BENCHMARKS.md 4.4).
     Warp's contact buffers, counters and index constants, shared by every env of that batch, are fields jax.vmap
-    never maps (g1_window_env.vmap_mapped): they go in as one copy (all seeds hold the same) and come back copied to every
-    seed."""
+    never maps (g1_window_env.vmap_mapped): they go in as one copy (all seeds hold the same) and come back copied
+    to every seed."""
     def g(*args):
         n = jax.tree.leaves(args)[0].shape[0]
         if n == 1:

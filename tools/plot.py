@@ -186,8 +186,8 @@ def at_budget(run, seconds: float):
 
 def budget_table(groups, seconds: float) -> str:
     """Markdown: per run its steady env steps/s (last charts/SPS) and at_budget; per group of several, the means."""
-    lines = [f"| run | seed | env steps/s | evaluated at (s after first row) | env steps | eval return at {seconds:g} s |",
-             "| --- | ---: | ---: | ---: | ---: | ---: |"]
+    lines = ["| run | seed | env steps/s | evaluated at (s after first row) | env steps | "
+             f"eval return at {seconds:g} s |", "| --- | ---: | ---: | ---: | ---: | ---: |"]
     for name, runs in groups.items():
         results = [at_budget(run, seconds) for run in runs]
         for run, (t, step, ret, _) in zip(runs, results):
