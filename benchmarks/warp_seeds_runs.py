@@ -65,8 +65,11 @@ for name in ns.scripts:
             if k in ("wall_time", "charts/SPS") or ra[k] == rb[k]:
                 continue
             x, y = float(ra[k] or "nan"), float(rb[k] or "nan")
-            rel = 0.0 if (math.isnan(x) and math.isnan(y)) else abs(x - y) / max(abs(y), 1e-6)
-            if not rel <= worst:
+            if math.isnan(x) or math.isnan(y):  # blank (or NaN) in one run only: a mismatch, never a NaN to compare
+                rel = 0.0 if math.isnan(x) and math.isnan(y) else math.inf
+            else:
+                rel = abs(x - y) / max(abs(y), 1e-6)
+            if rel > worst:
                 worst, where = rel, f"{k} at step {ra['global_step']}"
     ok = len(a) == len(b) and worst <= ns.tol
     failed |= not ok
