@@ -197,6 +197,11 @@ def test_budget_picks_the_last_evaluation_inside_the_budget(tmp_path, capsys):
     assert lines[2] == "| flowrl__1__1765500000 | 1 | 5,000 | 28 | 12,000 | 120.0 |"
     assert lines[3] == "| flowrl__2__1765500000 | 2 | 5,000 | 28 | 12,000 | 240.0 |"
     assert lines[4] == "| **flowrl** (mean of 2) | | | | 12,000 | **180.0** |"
+    # a run logged without wall_time, eval or SPS columns: blanks, not a KeyError
+    bare = {"global_step": run["global_step"], "run_name": "bare__1__1765500000", "seed": 1}
+    assert all(math.isnan(v) for v in plot.at_budget(bare, 30.0))
+    row = plot.budget_table({"bare": [bare]}, 30.0).splitlines()[2]
+    assert row == "| bare__1__1765500000 | 1 | nan | nan | nan | nan |"
     with pytest.raises(SystemExit):
         plot.main(["budget", str(tmp_path), "--seconds", "0"])
     assert "--seconds must be a positive number of seconds, got 0" in capsys.readouterr().err

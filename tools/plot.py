@@ -175,7 +175,8 @@ def at_budget(run, seconds: float):
     """(seconds since the first row, global_step, eval return, eval success rate) of the run's last
     evaluation at most `seconds` after its first CSV row; NaNs if there is none by then."""
     blank = np.full_like(run["global_step"], math.nan)
-    elapsed = run.get("wall_time", blank) - run.get("wall_time", blank)[0]
+    wall_time = run.get("wall_time", blank)
+    elapsed = wall_time - wall_time[0]
     returns, success = run.get("eval/episodic_return", blank), run.get("eval/success_rate", blank)
     ok = np.isfinite(returns) & (elapsed <= seconds)
     if not ok.any():
