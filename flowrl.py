@@ -101,7 +101,8 @@ class Args:
     updates_per_step: int = 16
     """gradient updates per batched env step; the update-to-data ratio is updates_per_step / num_envs
     (reference: 1 / 1). Defaults give each transition 16 * 1024 / 1024 = 16 sampled uses (reference: 256);
-    they were chosen for wall-clock on one GPU (docs/BENCHMARKS.md section 4), not tuned for return"""
+    16 was compared with 32 and 64 at fixed wall-clock budgets on one GPU (docs/BENCHMARKS.md 4.8, 4.10): 64
+    learned more in 108 s but collects env steps 3.5x slower (2M in ~17 min, two seeds); 8 was not run"""
     batch_size: int = 1024
     """minibatch size of every update (reference: 256)"""
     steps_per_chunk: int = 50
@@ -120,8 +121,9 @@ class Args:
     """Polyak factor, reference convention (their tau): target <- (1 - rate) target + rate online"""
     network: str = "simba"
     """network family: "simba" (residual SimBa blocks, SPEC section 4) or "plain" (the original FlowRL MLPs)"""
-    hidden: int = 512
-    """hidden width of every network"""
+    hidden: int = 256
+    """hidden width of every network (reference: 512). 256 against 512, measured with FlowRL on one GPU, two seeds
+    each (docs/BENCHMARKS.md 4.10): 1.8x the updates per second, higher return after 100-137 s (12.7 vs 7.6)"""
     expansion: int = 4
     """SimBa block's inner expansion factor (inner width = expansion * hidden)"""
     critic_blocks: int = 3

@@ -145,7 +145,7 @@ class Args:
     """network family: "simba" (residual SimBa blocks, SPEC section 4) or "plain" (the original FlowRL MLPs)"""
     hidden: int = 256
     """hidden width of the actor and the critic (PPO's 65k-transition batches x 4 epochs make the update's
-    cost grow with the width squared: 256 is a quarter of flowrl.py's 512)"""
+    cost grow with the width squared; 256 is also flowrl.py's and snqf.py's default, sac.py's is 512)"""
     expansion: int = 4
     """SimBa block's inner expansion factor (inner width = expansion * hidden)"""
     critic_blocks: int = 2

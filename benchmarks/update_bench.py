@@ -64,13 +64,14 @@ def main():
     p.add_argument("--batch-sizes", nargs="+", type=int, default=[1024, 4096, 16384])
     p.add_argument("--scan", type=int, default=64, help="updates per jitted call")
     p.add_argument("--repeats", type=int, default=3, help="timed calls after the compiling one")
+    p.add_argument("--hidden", type=int, default=None, help="network width (default: each script's own)")
     p.add_argument("--out", default=None, help="append one JSON line per result to this file")
     a = p.parse_args()
     print(f"jax {jax.__version__}, {jax.devices()[0].device_kind}", flush=True)
     results = []
     for name in a.scripts:
         for b in a.batch_sizes:
-            r = bench(name, b, a.scan, a.repeats)
+            r = bench(name, b, a.scan, a.repeats, **({} if a.hidden is None else {"hidden": a.hidden}))
             results.append(r)
             print(json.dumps(r), flush=True)
             if a.out:

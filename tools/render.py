@@ -16,8 +16,9 @@ the deterministic one of each script's `evaluate`, always (whatever --eval-deter
 flowrl/snqf integrate the flow from a^0 = 0, sac takes tanh of the Gaussian mean, ppo the Gaussian mean.
 
 Policy files: a checkpoint.pkl is 0.5-1.5 GB (critics, optimiser states, replay buffer, env state); `--export-policy
-POLICY.pkl CHECKPOINT` writes (atomically) a pickle of what rendering needs, about 17 MB for flowrl/snqf/sac and
-4 MB for ppo, and exits without rendering (it needs no OpenGL: MUJOCO_GL=disable unless MUJOCO_GL is set):
+POLICY.pkl CHECKPOINT` writes (atomically) a pickle of what rendering needs, about 4 MB at width 256 (flowrl,
+snqf and ppo defaults), 17 MB at 512 (sac's), and exits without rendering (it needs no OpenGL: MUJOCO_GL=disable
+unless MUJOCO_GL is set):
 {"format": "g1-policy-1", "script", "args", "global_step", "run_name", "actor": learner.params["actor"] and
 "obs_norm": the normaliser's {"mean", "var", "count"}, all as numpy arrays}. load_policy and the command line take
 a policy file wherever they take a checkpoint; its arrays are checked against the same TrainState template (tree
@@ -489,8 +490,8 @@ def parse_args(argv=None):
     p.add_argument("checkpoint", nargs="?", help="runs/<run>/checkpoint.pkl of flowrl.py, snqf.py, sac.py or ppo.py, "
                    "or a policy file written by --export-policy")
     p.add_argument("--export-policy", metavar="POLICY.pkl", help="write the checkpoint's actor and observation "
-                   "normaliser to POLICY.pkl (about 17 MB, 4 MB for ppo; render it as a checkpoint) and exit without "
-                   "rendering; the other options are ignored")
+                   "normaliser to POLICY.pkl (about 4 MB at width 256, 17 MB at 512; render it as a checkpoint) and "
+                   "exit without rendering; the other options are ignored")
     p.add_argument("--random-policy", metavar="SCRIPT", help="render fresh parameters of SCRIPT (flowrl, snqf, sac, "
                    "ppo) instead of a checkpoint")
     p.add_argument("--out", default="rollout.gif", help="output file: .gif (Pillow) or .mp4 (needs imageio)")
