@@ -68,10 +68,11 @@ def main():
     p.add_argument("--out", default=None, help="append one JSON line per result to this file")
     a = p.parse_args()
     print(f"jax {jax.__version__}, {jax.devices()[0].device_kind}", flush=True)
+    overrides = {} if a.hidden is None else {"hidden": a.hidden}
     results = []
     for name in a.scripts:
         for b in a.batch_sizes:
-            r = bench(name, b, a.scan, a.repeats, **({} if a.hidden is None else {"hidden": a.hidden}))
+            r = bench(name, b, a.scan, a.repeats, **overrides)
             results.append(r)
             print(json.dumps(r), flush=True)
             if a.out:
