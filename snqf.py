@@ -96,8 +96,10 @@ class Args:
     updates_per_step: int = 16
     """gradient updates per batched env step; the update-to-data ratio is updates_per_step / num_envs
     (reference: 1 / 1). Defaults give each transition 16 * 1024 / 1024 = 16 sampled uses (reference: 256);
-    16 was compared with 32 and 64 at fixed wall-clock budgets on one GPU (docs/BENCHMARKS.md 4.8, 4.10): 64
-    learned more in 108 s but collects env steps 3.5x slower (2M in ~17 min, two seeds); 8 was not run"""
+    16 was compared, for FlowRL, with 32 and 64 at fixed wall-clock budgets on one GPU (docs/BENCHMARKS.md 4.8,
+    4.10, 4.11): 32 learns more per env step (23 vs 14 at 1.95M, width 256) but steps 1.7x slower, and its lead
+    in a fixed time rests on one of two seeds; 64 learned more in 108 s but collects env steps 3.5x slower (2M in
+    ~17 min, two seeds); 8 was not run"""
     batch_size: int = 1024
     """minibatch size of every update (reference: 256)"""
     steps_per_chunk: int = 50
