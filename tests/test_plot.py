@@ -205,3 +205,23 @@ def test_budget_picks_the_last_evaluation_inside_the_budget(tmp_path, capsys):
     with pytest.raises(SystemExit):
         plot.main(["budget", str(tmp_path), "--seconds", "0"])
     assert "--seconds must be a positive number of seconds, got 0" in capsys.readouterr().err
+
+
+def test_steps_picks_the_evaluation_nearest_each_step_within_5_percent(tmp_path, capsys):
+    # evaluations (return = slope * step / 100) at rows 3, 7, 11, 15, 19: steps 4000, 8000, 12000, 16000, 20000
+    steps = list(range(1000, 20001, 1000))
+    write_run(tmp_path, "flowrl__1__1765500000", steps, slope=1.0)
+    write_run(tmp_path, "flowrl__2__1765500000", steps[:10], slope=2.0)  # evaluated at 4000, 8000, 10000 (last)
+    run = plot.load_run(tmp_path / "flowrl__1__1765500000")
+    assert plot.at_step(run, 12000) == (12000, 120.0)
+    assert plot.at_step(run, 12500) == (12000, 120.0)       # 500 from 12000: within 5 % of 12,500
+    assert all(math.isnan(v) for v in plot.at_step(run, 14000))  # nearest are 2000 away: more than 5 %
+    assert plot.main(["steps", str(tmp_path), "--at", "8000", "20000"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0] == "| run | seed | return at 8,000 | return at 20,000 |"
+    assert lines[2] == "| flowrl__1__1765500000 | 1 | 80.0 | 200.0 |"
+    assert lines[3] == "| flowrl__2__1765500000 | 2 | 160.0 |  |"  # seed 2 stopped at 10,000
+    assert lines[4] == "| **flowrl** (mean) | | **120.0** (n=2) | **200.0** (n=1) |"
+    with pytest.raises(SystemExit):
+        plot.main(["steps", str(tmp_path), "--at", "-5"])
+    assert "--at takes positive env step counts, got -5" in capsys.readouterr().err

@@ -4,11 +4,12 @@ and small committable copies of those CSVs.
     python tools/plot.py runs/ --out plots/ --reference [--log-x]
     python tools/plot.py downsample runs/flowrl__1__1765500000 --out docs/results/ --max-rows 200
     python tools/plot.py budget runs/ --seconds 200
+    python tools/plot.py steps runs/ --at 500000 1000000 2000000
 
 Inputs (every command): run directories (runs/<exp_name>__<seed>__<unix time>/), metrics.csv paths,
 downsampled CSVs named <exp_name>__<seed>__<unix time>.csv, shell globs, or a parent directory
-(runs/, docs/results/) meaning every run below it. A first argument `downsample` or `budget` selects
-that command; anything else plots.
+(runs/, docs/results/) meaning every run below it. A first argument `downsample`, `budget` or `steps`
+selects that command; anything else plots.
 
 Plot: runs are grouped by exp_name (the run name's part before the first "__"). It writes
     eval_return.png            eval/episodic_return vs env steps
@@ -37,6 +38,10 @@ clock as eval_return_wallclock.png: it starts after the first chunk and its comp
 compiles or kernel caches differ compare on training time alone; it includes any downtime before a
 resume), with the env steps reached by then and the run's steady env steps/s, one row per run and one
 per group (mean over its seeds).
+
+Steps: a Markdown table of each run's evaluation return at given env steps (--at): the evaluation
+nearest to each, if one lies within 5 % of it (evaluations land on whole chunks, e.g. 1,024,000 for 1M),
+else blank; one row per run and one per group (mean over the seeds that have a value, and how many).
 """
 
 import argparse
@@ -199,6 +204,36 @@ def budget_table(groups, seconds: float) -> str:
         if len(runs) > 1:
             step, ret = (np.nanmean([r[k] for r in results]) for k in (1, 2))
             lines.append(f"| **{name}** (mean of {len(runs)}) | | | | {step:,.0f} | **{ret:.1f}** |")
+    return "\n".join(lines)
+
+
+def at_step(run, step: float, tolerance: float = 0.05):
+    """(global_step, eval return) of the run's evaluation nearest to `step`, if within tolerance * step; else NaNs."""
+    returns = run.get("eval/episodic_return", np.full_like(run["global_step"], math.nan))
+    ok = np.isfinite(returns)
+    if not ok.any():
+        return math.nan, math.nan
+    steps, values = run["global_step"][ok], returns[ok]
+    i = int(np.argmin(np.abs(steps - step)))
+    return (steps[i], values[i]) if abs(steps[i] - step) <= tolerance * step else (math.nan, math.nan)
+
+
+def steps_table(groups, at) -> str:
+    """Markdown: per run the eval return at each of the env steps `at` (at_step); per group of several, the mean
+    over the seeds that reached it."""
+    lines = ["| run | seed | " + " | ".join(f"return at {s:,.0f}" for s in at) + " |",
+             "| --- | ---: |" + " ---: |" * len(at)]
+    for name, runs in groups.items():
+        results = [[at_step(run, s)[1] for s in at] for run in runs]
+        for run, values in zip(runs, results):
+            cells = " | ".join("" if math.isnan(v) else f"{v:.1f}" for v in values)
+            lines.append(f"| {run['run_name']} | {run['seed']} | {cells} |")
+        if len(runs) > 1:
+            cells = []
+            for values in zip(*results):
+                have = [v for v in values if not math.isnan(v)]
+                cells.append(f"**{np.mean(have):.1f}** (n={len(have)})" if have else "")
+            lines.append(f"| **{name}** (mean) | | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -374,8 +409,22 @@ def main(argv=None):
         print(budget_table(group_runs(_load_all(args.inputs)), args.seconds))
         return 0
 
+    if argv[:1] == ["steps"]:
+        parser = argparse.ArgumentParser(prog="plot.py steps",
+                                         description="Evaluation return at given env steps (Markdown table).")
+        parser.add_argument("inputs", nargs="+",
+                            help="run dirs, metrics.csv paths, downsampled CSVs, globs or a parent dir")
+        parser.add_argument("--at", type=float, nargs="+", required=True, help="env steps, e.g. 500000 1000000")
+        args = parser.parse_args(argv[1:])
+        bad = [s for s in args.at if not (math.isfinite(s) and s > 0)]
+        if bad:
+            parser.error(f"--at takes positive env step counts, got {bad[0]:g}")
+        print(steps_table(group_runs(_load_all(args.inputs)), args.at))
+        return 0
+
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                     epilog="`plot.py downsample -h` and `plot.py budget -h` for the other commands.")
+                                     epilog="`plot.py downsample -h`, `plot.py budget -h` and `plot.py steps -h` "
+                                            "for the other commands.")
     parser.add_argument("inputs", nargs="+",
                         help="run dirs, metrics.csv paths, downsampled CSVs, globs or a parent dir")
     parser.add_argument("--out", default="plots", help="directory for the PNG files")
