@@ -1,9 +1,16 @@
 """PPO on HumanoidBench's g1-window-v0 (MuJoCo MJX): one self-contained, fully jitted script.
 
-Schulman et al. 2017, "Proximal Policy Optimization Algorithms", arXiv 1707.06347, with generalised
+Schulman et al. 2017, "Proximal Policy Optimization Algorithms", arXiv 1707.06347 ("the paper"), with generalised
 advantage estimation (Schulman et al. 2016, arXiv 1506.02438), in the style of PureJaxRL (Lu et al.
 2022): thousands of parallel MJX envs, and the rollout, GAE and every epoch of minibatch updates
 jitted together on the device.
+
+    init; then, iteration after iteration, with all num_envs envs at once:
+      rollout                num_steps env steps with a ~ pi_theta(s) (`env_step`), V(s_t) and V(s'_t) recorded
+      gae                    advantages A_t and value targets R_t, a reverse scan over the rollout
+      update_epochs times, over num_minibatches minibatches of the reshuffled rollout (`update`):
+        ppo_loss             L_pi - ent_coef H + vf_coef L_V; one Adam step after clipping the gradient norm
+    evaluate every eval_every env steps (a = mu(s))
 
 Policy: pi_theta(a|s) = N(mu_theta(s), diag(sigma^2)), log sigma a state-independent parameter vector
 (`log_std`), no tanh. The env clips actions to [-1, 1]; the rollout stores the UNCLIPPED sample and
@@ -35,16 +42,15 @@ one Adam (eps 1e-5) step on all parameters after clipping the global gradient no
 update_epochs epochs over num_minibatches minibatches, reshuffled every epoch. Diagnostics:
 approx_kl = mean((rho - 1) - log rho) (Schulman's k3 estimator, as CleanRL), clipfrac = mean(|rho - 1| > eps).
 
-Choices, against PureJaxRL's and CleanRL's ppo_continuous_action.py:
+Choices, against PureJaxRL's and CleanRL's ppo_continuous_action.py ("the references"; docs/ALGORITHMS.md 4):
   * Truncations bootstrap from V(final_obs) (above). Both references treat a truncation as a
     termination (PureJaxRL's `done`, CleanRL's `next_done = terminations | truncations`).
   * Networks: separate actor and critic from simba.py (SimBa, or the plain FlowRL stacks with
     --network plain) instead of 2 x 64 tanh MLPs. The actor's head starts at scale 0.01 and the
     critic's at 1.0 (the references' orthogonal gains); log_std starts at init_log_std (0, as both).
   * Observations: RSNorm (SimBa), updated with every env step's batch before acting (as their
-    NormalizeVecObs / NormalizeObservation wrappers) and skipped for a batch holding a non-finite
-    observation, clipped to +-obs_clip (CleanRL: 10; PureJaxRL: no clip). The rollout stores the
-    normalised observation, so log pi_old and the update see the same inputs.
+    NormalizeVecObs / NormalizeObservation wrappers), clipped to +-obs_clip (CleanRL: 10; PureJaxRL: no
+    clip). The rollout stores the normalised observation, so log pi_old and the update see the same inputs.
   * Rewards (--norm-reward, default on, as both): r / sqrt(Var[G] + 1e-8), G a per-env discounted
     running return G <- gamma G + r, reset after an episode's last step, Var by RSNorm's merge
     (PureJaxRL's NormalizeVecReward; CleanRL's NormalizeReward, which also clips to +-10: we do not).
@@ -57,15 +63,7 @@ Choices, against PureJaxRL's and CleanRL's ppo_continuous_action.py:
     ent_coef 0, vf_coef 0.5, max_grad_norm 0.5 (both). 50M env steps (PureJaxRL's default; the source
     study's PPO reports 19-21 at 20M).
   * Logged losses are averaged over every accepted minibatch update of a chunk (CleanRL logs the last).
-  * One iteration = one rollout + GAE + update_epochs x num_minibatches updates; `chunk` is one jitted
-    lax.scan over `iterations_per_chunk` iterations, `train` composes init, chunks and evaluate in pure
-    JAX (jax.vmap(train) trains seeds in parallel; so does --num-seeds). No warm-up.
-  * --num-devices: several seeds are split over local devices with jax.shard_map (each device runs its
-    seeds' whole chunk, no communication); one seed's training envs are split with sharding
-    annotations and XLA partitions the env step (`batched`). Results equal the one-device run's.
-  * Non-finite guard: a minibatch update that yields a non-finite loss or parameter is undone (the
-    last good parameters and optimiser state are kept), its step and quantity recorded, and the Python
-    loop stops (exit code 1) without checkpointing, so the last checkpoint holds good parameters.
+How the script runs (scan layout, devices, non-finite guards): the notes below the fence line.
 """
 
 import csv
@@ -95,6 +93,55 @@ from g1_window_env import SUCCESS_RETURN, split_shared, vmap_mapped
 
 @dataclass
 class Args:
+    network: str = "simba"
+    """network family: "simba" (residual SimBa blocks, docs/ALGORITHMS.md 3) or "plain" (the original FlowRL MLPs)"""
+    hidden: int = 256
+    """hidden width of the actor and the critic (PPO's 65k-transition batches x 4 epochs make the update's
+    cost grow with the width squared; 256 is also flowrl.py's and snqf.py's default, sac.py's is 512)"""
+    expansion: int = 4
+    """SimBa block's inner expansion factor (inner width = expansion * hidden)"""
+    critic_blocks: int = 2
+    """SimBa blocks of the critic V(s) (docs/ALGORITHMS.md 3: 2 for a value network)"""
+    actor_blocks: int = 2
+    """SimBa blocks of the actor mu(s)"""
+    init_log_std: float = 0.0
+    """initial log standard deviation of every action dimension (state-independent, learned)"""
+    learning_rate: float = 3e-4
+    """Adam learning rate of all parameters (both references: 3e-4)"""
+    anneal_lr: bool = False
+    """anneal the learning rate linearly to 0 over total_timesteps, per iteration (as CleanRL); a resumed
+    run with another total_timesteps continues on the new schedule"""
+    gamma: float = 0.99
+    """discount factor (both references: 0.99)"""
+    gae_lambda: float = 0.95
+    """lambda of GAE(lambda) (both references: 0.95)"""
+    clip_coef: float = 0.2
+    """eps of the clipped surrogate (and of the value clipping; both references: 0.2)"""
+    clip_vloss: bool = True
+    """clip the value update to +-clip_coef around the rollout's values (CleanRL's clipped value loss)"""
+    norm_adv: bool = True
+    """normalise advantages to zero mean and unit std per minibatch"""
+    ent_coef: float = 0.0
+    """coefficient of the entropy bonus (both references: 0)"""
+    vf_coef: float = 0.5
+    """coefficient of the value loss (both references: 0.5)"""
+    max_grad_norm: float = 0.5
+    """clip the global norm of the gradient (actor, log_std and critic together) to this (both references: 0.5)"""
+    norm_reward: bool = True
+    """divide rewards by the running std of a per-env discounted return (PureJaxRL's NormalizeVecReward)"""
+    obs_clip: float = 10.0
+    """RSNorm-normalised observations are clipped to +-obs_clip"""
+    num_envs: int = 2048
+    """parallel training envs per seed (PureJaxRL: 2048; CleanRL: 1)"""
+    num_steps: int = 32
+    """rollout length: steps of every env per iteration; one iteration's batch is num_envs * num_steps
+    transitions (65,536 at the defaults; PureJaxRL: 10 steps; CleanRL: 2048)"""
+    update_epochs: int = 4
+    """passes over each rollout's batch, reshuffled into minibatches every pass (PureJaxRL: 4; CleanRL: 10)"""
+    num_minibatches: int = 32
+    """minibatches per epoch; each holds num_envs * num_steps / num_minibatches transitions (2,048 at the defaults;
+    both references: 32 minibatches)"""
+    # --- run and scale -------------------------------------------------------------------------------------
     exp_name: str = os.path.splitext(os.path.basename(__file__))[0]
     """experiment name; each seed logs to runs/<exp_name>__<seed>__<unix time>/"""
     seed: int = 1
@@ -109,55 +156,8 @@ class Args:
     """MJX implementation for g1_window_env.EnvConfig: "auto" (warp on GPU when installed, else jax), "jax", "warp" """
     total_timesteps: int = 50_000_000
     """env steps per seed (the last chunk may overshoot by less than one chunk)"""
-    num_envs: int = 2048
-    """parallel training envs per seed"""
-    num_steps: int = 32
-    """rollout length: steps of every env per iteration; one iteration's batch is num_envs * num_steps
-    transitions (65,536 at the defaults)"""
     iterations_per_chunk: int = 1
     """rollout + update iterations per jitted chunk (one lax.scan); one CSV row and progress line per chunk"""
-    update_epochs: int = 4
-    """passes over each rollout's batch (reshuffled into minibatches every pass)"""
-    num_minibatches: int = 32
-    """minibatches per epoch; each holds num_envs * num_steps / num_minibatches transitions (2,048 at the defaults)"""
-    learning_rate: float = 3e-4
-    """Adam learning rate of all parameters"""
-    anneal_lr: bool = False
-    """anneal the learning rate linearly to 0 over total_timesteps, per iteration (as CleanRL); a resumed
-    run with another total_timesteps continues on the new schedule"""
-    gamma: float = 0.99
-    """discount factor"""
-    gae_lambda: float = 0.95
-    """lambda of GAE(lambda)"""
-    clip_coef: float = 0.2
-    """eps of the clipped surrogate (and of the value clipping)"""
-    clip_vloss: bool = True
-    """clip the value update to +-clip_coef around the rollout's values (CleanRL's clipped value loss)"""
-    norm_adv: bool = True
-    """normalise advantages to zero mean and unit std per minibatch"""
-    ent_coef: float = 0.0
-    """coefficient of the entropy bonus"""
-    vf_coef: float = 0.5
-    """coefficient of the value loss"""
-    max_grad_norm: float = 0.5
-    """clip the global norm of the gradient (actor, log_std and critic together) to this"""
-    norm_reward: bool = True
-    """divide rewards by the running std of a per-env discounted return (PureJaxRL's NormalizeVecReward)"""
-    init_log_std: float = 0.0
-    """initial log standard deviation of every action dimension (state-independent, learned)"""
-    network: str = "simba"
-    """network family: "simba" (residual SimBa blocks, docs/ALGORITHMS.md 3) or "plain" (the original FlowRL MLPs)"""
-    hidden: int = 256
-    """hidden width of the actor and the critic (PPO's 65k-transition batches x 4 epochs make the update's
-    cost grow with the width squared; 256 is also flowrl.py's and snqf.py's default, sac.py's is 512)"""
-    expansion: int = 4
-    """SimBa block's inner expansion factor (inner width = expansion * hidden)"""
-    critic_blocks: int = 2
-    """SimBa blocks of the critic V(s) (docs/ALGORITHMS.md 3: 2 for a value network)"""
-    actor_blocks: int = 2
-    """SimBa blocks of the actor mu(s)"""
-    obs_clip: float = 10.0
-    """RSNorm-normalised observations are clipped to +-obs_clip"""
     num_eval_envs: int = 16
     """parallel evaluation episodes per seed (only each env's first episode counts)"""
     eval_every: int = 1_000_000
@@ -184,91 +184,16 @@ class Args:
     """the Weights & Biases project of --track"""
 
 
-# Fields a resumed run may change; every other field must match the checkpoint's.
-RESUMABLE_CHANGES = ("num_devices", "total_timesteps", "eval_every", "checkpoint_every",
-                     "time_limit", "resume", "tensorboard", "track", "wandb_project_name")
-NETWORKS = {"simba": ("simba", "simba"), "plain": ("plain_critic", "plain_actor")}  # (critic kind, actor kind)
-EVAL_KEYS = ("eval/episodic_return", "eval/episodic_length", "eval/success_rate")
-# A configuration that runs in minutes on a 2-core CPU (docs/BENCHMARKS.md 7); printed at start on a CPU.
-CPU_DEMO = "--num-envs 16 --num-steps 32 --num-minibatches 4 --hidden 64 --total-timesteps 20480 --eval-every 10240"
-ACTOR_OUT_SCALE = 0.01  # the actor head's init scale (CleanRL/PureJaxRL: orthogonal gain 0.01)
-
-
-def _flag(name: str) -> str:
-    return "--" + name.replace("_", "-")
-
-
-def validate_args(args: Args) -> None:
-    """Raise ValueError naming the offending flag, before any env is built or anything compiled."""
-
-    def need(ok, message):
-        if not ok:
-            raise ValueError(message)
-
-    positive = ["num_seeds", "total_timesteps", "num_envs", "num_steps", "iterations_per_chunk", "update_epochs",
-                "num_minibatches", "hidden", "expansion", "critic_blocks", "actor_blocks", "num_eval_envs",
-                "eval_every", "checkpoint_every"]
-    for name in positive:
-        value = getattr(args, name)
-        need(isinstance(value, int) and value > 0, f"{_flag(name)} must be a positive integer, got {value!r}")
-    need(args.impl in ("auto", "jax", "warp"), f"--impl must be 'auto', 'jax' or 'warp', got {args.impl!r}")
-    need(args.impl != "warp" or importlib.util.find_spec("warp") is not None,
-         "--impl warp needs MuJoCo Warp, which is not installed: pip install -e '.[warp]' (or pass --impl jax)")
-    need(isinstance(args.num_devices, int) and 0 <= args.num_devices <= jax.local_device_count(),
-         f"--num-devices must lie in [0, {jax.local_device_count()}] (the local devices; 0: all), "
-         f"got {args.num_devices!r}")
-    if args.num_seeds > 1:
-        need(args.num_seeds % num_devices(args) == 0,
-             f"--num-seeds ({args.num_seeds}) must be a multiple of the number of devices ({num_devices(args)}): "
-             "every device trains the same number of seeds")
-    else:
-        need(args.num_envs % num_devices(args) == 0,
-             f"--num-envs ({args.num_envs}) must be a multiple of the number of devices ({num_devices(args)}): "
-             "with one seed, every device steps the same number of its envs")
-    for name in ["eval_max_steps"]:
-        need(getattr(args, name) >= 0, f"{_flag(name)} must be >= 0, got {getattr(args, name)!r}")
-    need(isinstance(args.time_limit, (int, float)) and math.isfinite(args.time_limit) and args.time_limit >= 0,
-         f"--time-limit must be a finite number of seconds >= 0 (0: no limit), got {args.time_limit!r}")
-    if args.track:  # here, before any env is built or anything compiled; run() imports it again to log
-        try:
-            import wandb  # noqa: F401
-        except ImportError:
-            raise ValueError("--track needs Weights & Biases, which is not installed: pip install wandb "
-                             "(or leave out --track)") from None
-    need(math.isfinite(args.learning_rate) and args.learning_rate > 0,
-         f"--learning-rate must be a positive finite number, got {args.learning_rate!r}")
-    need(0.0 <= args.gamma <= 1.0, f"--gamma must lie in [0, 1], got {args.gamma!r}")
-    need(0.0 <= args.gae_lambda <= 1.0, f"--gae-lambda must lie in [0, 1], got {args.gae_lambda!r}")
-    need(math.isfinite(args.clip_coef) and args.clip_coef > 0,
-         f"--clip-coef must be a positive finite number, got {args.clip_coef!r}")
-    need(math.isfinite(args.ent_coef) and args.ent_coef >= 0,
-         f"--ent-coef must be a finite number >= 0, got {args.ent_coef!r}")
-    need(math.isfinite(args.vf_coef) and args.vf_coef > 0,
-         f"--vf-coef must be a positive finite number, got {args.vf_coef!r}")
-    need(math.isfinite(args.max_grad_norm) and args.max_grad_norm > 0,
-         f"--max-grad-norm must be a positive finite number, got {args.max_grad_norm!r}")
-    need(math.isfinite(args.init_log_std), f"--init-log-std must be finite, got {args.init_log_std!r}")
-    need(args.network in NETWORKS, f"--network must be one of {sorted(NETWORKS)}, got {args.network!r}")
-    need(args.obs_clip > 0, f"--obs-clip must be positive, got {args.obs_clip!r}")
-    batch = args.num_envs * args.num_steps
-    need(batch % args.num_minibatches == 0,
-         f"--num-envs * --num-steps ({args.num_envs} * {args.num_steps} = {batch}) must be divisible by "
-         f"--num-minibatches ({args.num_minibatches}): change --num-minibatches or --num-steps")
-    need(not args.norm_adv or batch // args.num_minibatches >= 2,
-         f"--num-minibatches ({args.num_minibatches}) leaves minibatches of {batch // args.num_minibatches} "
-         "transition(s): --norm-adv needs at least 2 per minibatch")
-
-
 # ---------------------------------------------------------------------------------------------------
 # Networks and the distribution: actor mu(s) with a state-independent log_std, critic V(s).
 # ---------------------------------------------------------------------------------------------------
 
-def init_params(key: jax.Array, args: Args, obs_size: int, action_size: int) -> dict:
-    """PPO's parameters: actor mu_theta, its log_std vector and the critic V_phi (separate networks).
+NETWORKS = {"simba": ("simba", "simba"), "plain": ("plain_critic", "plain_actor")}  # (critic kind, actor kind)
+ACTOR_OUT_SCALE = 0.01  # the actor head's init scale (CleanRL/PureJaxRL: orthogonal gain 0.01)
 
-    jax 0.10's CPU backend can deadlock on machines with few cores when one jitted program runs several batched
-    (vmapped) QRs, which the orthogonal initialiser uses; so vmapped `init` builds seeds' networks one after
-    another (custom_vmap + lax.map) and `run` initialises seeds one at a time (as flowrl.py)."""
+
+def init_params(key: jax.Array, args: Args, obs_size: int, action_size: int) -> dict:
+    """PPO's parameters: actor mu_theta, its log_std vector and the critic V_phi (separate networks)."""
     critic_kind, actor_kind = NETWORKS[args.network]
     k_actor, k_critic = jax.random.split(key)
     net = dict(hidden=args.hidden, expansion=args.expansion)
@@ -297,7 +222,7 @@ def gaussian_entropy(log_std: jax.Array) -> jax.Array:
 
 
 # ---------------------------------------------------------------------------------------------------
-# GAE and the losses (pure functions of arrays; see the header for the equations).
+# GAE and the losses: pure functions of arrays, a minibatch and `args` (static numbers); equations in the header.
 # ---------------------------------------------------------------------------------------------------
 
 def gae(rewards, values, next_values, terminated, done, gamma: float, lam: float):
@@ -339,22 +264,23 @@ def value_loss(values, old_values, returns, clip_coef: float, clip: bool):
     return 0.5 * jnp.mean(jnp.maximum(unclipped, jnp.square(clipped - returns)))
 
 
-class Minibatch(NamedTuple):
+class Batch(NamedTuple):
     obs: jax.Array         # (B, obs_size) normalised observations
     action: jax.Array      # (B, action_size) unclipped sampled actions
     log_prob: jax.Array    # (B,) log pi_old(a|s)
     value: jax.Array       # (B,) V_old(s)
     advantage: jax.Array   # (B,) GAE advantages (unnormalised)
-    ret: jax.Array         # (B,) value targets A + V_old
+    returns: jax.Array     # (B,) value targets A + V_old
 
 
-def ppo_loss(params: dict, mb: Minibatch, args: Args):
+def ppo_loss(params: dict, batch: Batch, args: Args):
     """L = L_pi - ent_coef H + vf_coef L_V on one minibatch -> (loss, metrics)."""
-    mean = simba.apply(params["actor"], mb.obs)
-    log_prob = gaussian_log_prob(mean, params["log_std"], mb.action)
-    advantages = normalize_advantages(mb.advantage) if args.norm_adv else mb.advantage
-    pg_loss, approx_kl, clipfrac = policy_loss(log_prob, mb.log_prob, advantages, args.clip_coef)
-    v_loss = value_loss(value_fn(params["critic"], mb.obs), mb.value, mb.ret, args.clip_coef, args.clip_vloss)
+    mean = simba.apply(params["actor"], batch.obs)
+    log_prob = gaussian_log_prob(mean, params["log_std"], batch.action)
+    advantages = normalize_advantages(batch.advantage) if args.norm_adv else batch.advantage
+    pg_loss, approx_kl, clipfrac = policy_loss(log_prob, batch.log_prob, advantages, args.clip_coef)
+    v_loss = value_loss(value_fn(params["critic"], batch.obs), batch.value, batch.returns, args.clip_coef,
+                        args.clip_vloss)
     entropy = gaussian_entropy(params["log_std"])
     loss = pg_loss - args.ent_coef * entropy + args.vf_coef * v_loss
     return loss, {"losses/policy_loss": pg_loss, "losses/value_loss": v_loss, "losses/entropy": entropy,
@@ -379,17 +305,17 @@ def make_optimizer(args: Args):
     return optax.flatten(optax.chain(optax.clip_by_global_norm(args.max_grad_norm), optax.scale_by_adam(eps=1e-5)))
 
 
-def update(args: Args, tx, learner: Learner, mb: Minibatch, learning_rate: jax.Array):
-    """One Adam step on the PPO loss of minibatch `mb` -> (learner, metrics)."""
-    (loss, metrics), grads = jax.value_and_grad(ppo_loss, has_aux=True)(learner.params, mb, args)
+def update(args: Args, tx, learner: Learner, batch: Batch, learning_rate: jax.Array):
+    """One Adam step on the PPO loss of a minibatch -> (learner, metrics)."""
+    (loss, metrics), grads = jax.value_and_grad(ppo_loss, has_aux=True)(learner.params, batch, args)
     updates, opt_state = tx.update(grads, learner.opt_state, learner.params)
-    updates = jax.tree.map(lambda u: -learning_rate * u, updates)
+    updates = jax.tree.map(lambda step: -learning_rate * step, updates)
     learner = Learner(optax.apply_updates(learner.params, updates), opt_state)
     return learner, {**metrics, "losses/loss": loss, "losses/grad_norm": _global_norm(grads)}
 
 
 # ---------------------------------------------------------------------------------------------------
-# Training: init, chunk, evaluate, train.
+# Training: init, env_step, rollout, learn, iteration, chunk, evaluate, train.
 # ---------------------------------------------------------------------------------------------------
 
 class Transition(NamedTuple):
@@ -403,7 +329,7 @@ class Transition(NamedTuple):
     done: jax.Array        # (N,) terminated or truncated
 
 
-class TrainState(NamedTuple):
+class RunnerState(NamedTuple):
     learner: Learner
     obs_norm: simba.RSNormState
     reward_norm: simba.RSNormState     # statistics of the discounted return G (size 1), for norm_reward
@@ -417,81 +343,57 @@ class TrainState(NamedTuple):
 
 
 class TrainFns(NamedTuple):
-    init: Callable      # key -> TrainState
-    chunk: Callable     # TrainState -> (TrainState, metrics)
-    evaluate: Callable  # (TrainState, key) -> metrics
-    train: Callable     # key -> (TrainState, metrics)
-    rollout: Callable   # TrainState -> (TrainState, Transition (num_steps, num_envs, ...), env metrics)
+    init: Callable      # key -> RunnerState
+    chunk: Callable     # RunnerState -> (RunnerState, metrics)
+    evaluate: Callable  # (RunnerState, key) -> metrics
+    train: Callable     # key -> (RunnerState, metrics)
+    rollout: Callable   # RunnerState -> (RunnerState, Transition (num_steps, num_envs, ...), episode stats)
     num_chunks: int     # chunks `train` runs to reach total_timesteps
-
-
-def _all_finite(tree) -> jax.Array:
-    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)]))
-
-
-def _masked_mean(values: jax.Array, mask: jax.Array) -> jax.Array:
-    return jnp.sum(jnp.where(mask, values, 0.0)) / jnp.maximum(jnp.sum(mask), 1)
 
 
 def make_train(args: Args, env, eval_env=None) -> TrainFns:
     """Pure functions for one seed; batch seeds with jax.vmap. `args` is static configuration."""
     eval_env = env if eval_env is None else eval_env
-    obs_size, action_size, n = env.observation_size, env.action_size, args.num_envs
+    obs_size, action_size, num_envs = env.observation_size, env.action_size, args.num_envs
     tx = make_optimizer(args)
     steps_per_chunk = args.num_steps * args.iterations_per_chunk
-    num_chunks = math.ceil(math.ceil(args.total_timesteps / n) / steps_per_chunk)
+    num_chunks = math.ceil(math.ceil(args.total_timesteps / num_envs) / steps_per_chunk)
     num_iterations = num_chunks * args.iterations_per_chunk
-    batch_size = n * args.num_steps
+    batch_size = num_envs * args.num_steps
     minibatch_size = batch_size // args.num_minibatches
-    eval_steps = args.eval_max_steps or eval_env.episode_length
 
     def normalize(obs_norm, obs):
         return simba.rsnorm_apply(obs_norm, obs, clip=args.obs_clip)
 
-    @jax.custom_batching.custom_vmap
-    def make_learner(key):
+    @seed_by_seed
+    def init_learner(key):
         params = init_params(key, args, obs_size, action_size)
         return Learner(params, tx.init(params))
 
-    @make_learner.def_vmap
-    def _(axis_size, in_batched, keys):  # vmapped over seeds: one seed after another (see init_params)
-        learners = jax.lax.map(make_learner, keys)
-        return learners, jax.tree.map(lambda _: True, learners)
-
-    # Names of the quantities the non-finite guard checks, read off one abstract update.
-    learner_shape = jax.eval_shape(make_learner, jax.random.PRNGKey(0))
-    mb_shape = Minibatch(jnp.zeros((2, obs_size)), jnp.zeros((2, action_size)), *[jnp.zeros(2)] * 4)
-    _, m_shape = jax.eval_shape(functools.partial(update, args, tx), learner_shape, mb_shape, jnp.float32(1.0))
-    checked = sorted(m_shape) + [f"params/{name}" for name in sorted(learner_shape.params)]
+    example = Batch(jnp.zeros((2, obs_size)), jnp.zeros((2, action_size)), *[jnp.zeros(2)] * 4)
+    guarded = guard_names(functools.partial(update, args, tx), init_learner, example, jnp.float32(1.0))
 
     def init(key):
         k_params, k_env, k_state = jax.random.split(key, 3)
-        zero = jnp.zeros((), jnp.int32)
-        return TrainState(
-            learner=make_learner(k_params), obs_norm=simba.rsnorm_init(obs_size), reward_norm=simba.rsnorm_init(1),
-            running_return=jnp.zeros(n), env_state=jax.vmap(env.reset)(jax.random.split(k_env, n)), key=k_state,
-            step=zero, nonfinite_env_steps=zero, error_step=zero - 1,
-            error={name: jnp.zeros((), bool) for name in checked})
+        return RunnerState(
+            learner=init_learner(k_params), obs_norm=simba.rsnorm_init(obs_size), reward_norm=simba.rsnorm_init(1),
+            running_return=jnp.zeros(num_envs), env_state=jax.vmap(env.reset)(jax.random.split(k_env, num_envs)),
+            key=k_state, step=jnp.zeros((), jnp.int32), **guard_init(guarded))
 
-    def env_step(state: TrainState, key):
-        """One batched env step with the current policy (+ RSNorm updates) -> (state, (transition, env metrics))."""
+    def env_step(state: RunnerState, key):
+        """One batched env step with the current policy (+ RSNorm updates) -> (state, (transition, episode stats))."""
         params = state.learner.params
         obs = state.env_state.obs
-        obs_ok = jnp.all(jnp.isfinite(obs))
-        obs_norm = jax.tree.map(lambda new, old: jnp.where(obs_ok, new, old),
-                                simba.rsnorm_update(state.obs_norm, obs), state.obs_norm)
+        obs_norm = rsnorm_update_finite(state.obs_norm, obs)
         norm_obs = normalize(obs_norm, obs)
         mean = simba.apply(params["actor"], norm_obs)
         action = mean + jnp.exp(params["log_std"]) * jax.random.normal(key, mean.shape)
         env_state = jax.vmap(env.step)(state.env_state, action)  # the env clips to [-1, 1]
-        info = env_state.info
         done = ((env_state.terminated + env_state.truncated) > 0).astype(jnp.float32)
         reward, reward_norm, running_return = env_state.reward, state.reward_norm, state.running_return
         if args.norm_reward:
             running_return = args.gamma * running_return + reward
-            ok = jnp.all(jnp.isfinite(running_return))
-            reward_norm = jax.tree.map(lambda new, old: jnp.where(ok, new, old),
-                                       simba.rsnorm_update(reward_norm, running_return[:, None]), reward_norm)
+            reward_norm = rsnorm_update_finite(reward_norm, running_return[:, None])
             reward = reward / jnp.sqrt(reward_norm.var[0] + 1e-8)
             running_return = jnp.where((done > 0) | ~jnp.isfinite(running_return), 0.0, running_return)
         transition = Transition(
@@ -499,122 +401,76 @@ def make_train(args: Args, env, eval_env=None) -> TrainFns:
             value=value_fn(params["critic"], norm_obs), reward=reward,
             next_value=value_fn(params["critic"], normalize(obs_norm, env_state.final_obs)),
             terminated=env_state.terminated, done=done)
-        env_metrics = {
-            "return_sum": jnp.sum(jnp.where(done > 0, info["episode_return"], 0.0)),
-            "length_sum": jnp.sum(jnp.where(done > 0, info["episode_length"], 0.0)),
-            "episodes": jnp.sum(done),
-            **{f"reward_terms/{k}": jnp.mean(v) for k, v in info["terms"].items()},
-        }
-        state = state._replace(
-            obs_norm=obs_norm, reward_norm=reward_norm, running_return=running_return, env_state=env_state,
-            step=state.step + 1,
-            nonfinite_env_steps=state.nonfinite_env_steps + jnp.sum(info["nonfinite"] > 0).astype(jnp.int32))
-        return state, (transition, env_metrics)
+        state = state._replace(obs_norm=obs_norm, reward_norm=reward_norm, running_return=running_return,
+                               env_state=env_state, step=state.step + 1)
+        return count_nonfinite(state, env_state), (transition, episode_stats(env_state))
 
-    def guarded_update(state, mb_and_lr):
-        """One minibatch update; undone (first occurrence recorded) if a loss or parameter is non-finite."""
-        mb, learning_rate = mb_and_lr
-        learner, metrics = update(args, tx, state.learner, mb, learning_rate)
-        bad = {name: ~jnp.isfinite(v) for name, v in metrics.items()}
-        bad.update({f"params/{name}": ~_all_finite(p) for name, p in learner.params.items()})
-        any_bad = jnp.any(jnp.stack(list(bad.values())))
-        learner = jax.tree.map(lambda new, old: jnp.where(any_bad, old, new), learner, state.learner)
-        first = any_bad & (state.error_step < 0)
-        state = state._replace(
-            learner=learner,
-            error_step=jnp.where(first, state.step * n, state.error_step),
-            error={name: jnp.where(first, bad[name], v) for name, v in state.error.items()})
-        return state, (metrics, ~any_bad)
-
-    def rollout(state: TrainState):
-        """num_steps batched env steps with the current policy -> (state, time-major Transition, env metrics)."""
+    def rollout(state: RunnerState):
+        """num_steps batched env steps with the current policy -> (state, time-major Transition, episode stats)."""
         key, k_rollout = jax.random.split(state.key)
-        state, (traj, env_metrics) = jax.lax.scan(env_step, state._replace(key=key),
-                                                  jax.random.split(k_rollout, args.num_steps))
-        return state, traj, env_metrics
+        state, (traj, episodes) = jax.lax.scan(env_step, state._replace(key=key),
+                                               jax.random.split(k_rollout, args.num_steps))
+        return state, traj, episodes
 
-    def iteration(state: TrainState, _):
-        """Rollout of num_steps steps, GAE, then update_epochs x num_minibatches guarded updates."""
+    def learn(state: RunnerState, batch_and_lr):
+        """One minibatch update; undone if non-finite (nonfinite_guard)."""
+        batch, learning_rate = batch_and_lr
+        learner, metrics = update(args, tx, state.learner, batch, learning_rate)
+        state, accepted, nonfinite = nonfinite_guard(args, state, learner, metrics)
+        return state, (metrics, accepted, nonfinite)
+
+    def iteration(state: RunnerState, _):
+        """Rollout of num_steps steps, GAE, then update_epochs x num_minibatches minibatch updates."""
         iteration_index = state.step // args.num_steps
         if args.anneal_lr:
             learning_rate = args.learning_rate * (1.0 - iteration_index.astype(jnp.float32) / num_iterations)
         else:
             learning_rate = jnp.float32(args.learning_rate)
-        state, traj, env_metrics = rollout(state)
+        state, traj, episodes = rollout(state)
         advantages, returns = gae(traj.reward, traj.value, traj.next_value, traj.terminated, traj.done,
                                   args.gamma, args.gae_lambda)
         flat = lambda x: x.reshape(batch_size, *x.shape[2:])  # noqa: E731
-        batch = Minibatch(flat(traj.obs), flat(traj.action), flat(traj.log_prob), flat(traj.value),
-                          flat(advantages), flat(returns))
+        batch = Batch(flat(traj.obs), flat(traj.action), flat(traj.log_prob), flat(traj.value),
+                      flat(advantages), flat(returns))
 
         def epoch(state, _):
             key, k_perm = jax.random.split(state.key)
             perm = jax.random.permutation(k_perm, batch_size)
-            mbs = jax.tree.map(lambda x: x[perm].reshape(args.num_minibatches, minibatch_size, *x.shape[1:]), batch)
-            lrs = jnp.full(args.num_minibatches, learning_rate)
-            return jax.lax.scan(guarded_update, state._replace(key=key), (mbs, lrs))
+            minibatches = jax.tree.map(lambda x: x[perm].reshape(args.num_minibatches, minibatch_size, *x.shape[1:]),
+                                       batch)
+            learning_rates = jnp.full(args.num_minibatches, learning_rate)
+            return jax.lax.scan(learn, state._replace(key=key), (minibatches, learning_rates))
 
-        state, (metrics, ok) = jax.lax.scan(epoch, state, None, length=args.update_epochs)
-        residual = jnp.var(returns - traj.value)
-        explained = jnp.where(jnp.var(returns) > 0, 1.0 - residual / jnp.var(returns), jnp.nan)
+        state, (metrics, accepted, nonfinite) = jax.lax.scan(epoch, state, None, length=args.update_epochs)
+        unexplained = jnp.var(returns - traj.value)
+        explained = jnp.where(jnp.var(returns) > 0, 1.0 - unexplained / jnp.var(returns), jnp.nan)
         extra = {"losses/explained_variance": explained, "charts/learning_rate": learning_rate,
                  "charts/action_std": jnp.mean(jnp.exp(state.learner.params["log_std"])),
                  "charts/reward_scale": (1.0 / jnp.sqrt(state.reward_norm.var[0] + 1e-8) if args.norm_reward
                                          else jnp.float32(1.0))}
-        return state, (env_metrics, metrics, ok, extra)
+        return state, (episodes, metrics, accepted, nonfinite, extra)
 
-    def chunk(state: TrainState):
-        state, (env_m, m, ok, extra) = jax.lax.scan(iteration, state, None, length=args.iterations_per_chunk)
-        episodes = jnp.sum(env_m.pop("episodes"))
-        metrics = {
-            "charts/episodic_return": jnp.sum(env_m.pop("return_sum")) / jnp.where(episodes > 0, episodes, jnp.nan),
-            "charts/episodic_length": jnp.sum(env_m.pop("length_sum")) / jnp.where(episodes > 0, episodes, jnp.nan),
-            "charts/episodes": episodes.astype(jnp.float32),
-            "charts/nonfinite_env_steps": state.nonfinite_env_steps.astype(jnp.float32),
-            "charts/rejected_updates": jnp.sum(~ok).astype(jnp.float32),
-            **{k: jnp.mean(v) for k, v in env_m.items()},
-            **{k: _masked_mean(v, ok) for k, v in m.items()},
-            **{k: jnp.mean(jnp.asarray(v, jnp.float32)) for k, v in extra.items()},
-        }
-        return state, metrics
+    def chunk(state: RunnerState):
+        """iterations_per_chunk iterations -> (state, the chunk's metrics)."""
+        state, (episodes, metrics, accepted, nonfinite, extra) = jax.lax.scan(
+            iteration, state, None, length=args.iterations_per_chunk)
+        return state, {**chunk_metrics(state, episodes, nonfinite),
+                       **{k: _masked_mean(v, accepted) for k, v in metrics.items()},
+                       **{k: jnp.mean(jnp.asarray(v, jnp.float32)) for k, v in extra.items()}}
 
-    def evaluate(state: TrainState, key: jax.Array) -> dict:
-        """num_eval_envs episodes of at most eval_steps steps; only each env's first episode counts.
-        Steps until all of them have ended (or eval_steps)."""
-        m = args.num_eval_envs
-        k_reset, k_noise = jax.random.split(key)
+    def evaluate(state: RunnerState, key: jax.Array) -> dict:
+        """num_eval_envs episodes with a = mu(s) (--no-eval-deterministic: sampled); see evaluate_episodes."""
         params, obs_norm = state.learner.params, state.obs_norm
 
-        def body(carry, k):
-            env_leaves, ret, length, success, finished = carry
-            env_state = with_shared(env_leaves)
-            action = simba.apply(params["actor"], normalize(obs_norm, env_state.obs))
+        def policy(obs, key):
+            action = simba.apply(params["actor"], normalize(obs_norm, obs))
             if not args.eval_deterministic:
-                action = action + jnp.exp(params["log_std"]) * jax.random.normal(k, action.shape)
-            env_state = jax.vmap(eval_env.step)(env_state, action)
-            live = ~finished
-            done = (env_state.terminated + env_state.truncated) > 0
-            ret = ret + jnp.where(live, env_state.reward, 0.0)
-            success = jnp.where(live & done, env_state.info["success"] > 0, success)
-            return (split_shared(env_state)[0], ret, length + live, success, finished | done), None
-
-        env_state = jax.vmap(eval_env.reset)(jax.random.split(k_reset, m))
-        # Under a vmap over seeds the loop's predicate differs per seed, so jax.lax.while_loop batches its whole
-        # carry; the buffers that MJX's Warp Data shares among envs must not gain a seed axis (vmap_mapped), so
-        # they stay out of the carry: scratch space and constants, which every step rewrites or only reads.
-        env_leaves, with_shared = split_shared(env_state)
-        zeros = jnp.zeros(m)
-        carry = (env_leaves, zeros, zeros, jnp.zeros(m, bool), jnp.zeros(m, bool))
-        keys = jax.random.split(k_noise, eval_steps)
-        # Stop once every env's first episode has ended: MJX steps are latency-bound at a few envs, and early
-        # in training episodes last tens of steps, not eval_steps.
-        _, (_, ret, length, success, finished) = jax.lax.while_loop(
-            lambda c: (c[0] < eval_steps) & ~jnp.all(c[1][-1]),
-            lambda c: (c[0] + 1, body(c[1], keys[c[0]])[0]), (jnp.zeros((), jnp.int32), carry))
-        success = jnp.where(finished, success, ret >= SUCCESS_RETURN)  # rewards are >= 0 on g1-window-v0
-        return dict(zip(EVAL_KEYS, (jnp.mean(ret), jnp.mean(length), jnp.mean(success.astype(jnp.float32)))))
+                action = action + jnp.exp(params["log_std"]) * jax.random.normal(key, action.shape)
+            return action
+        return evaluate_episodes(args, eval_env, policy, key)
 
     def train(key: jax.Array):
+        """init, then num_chunks chunks, then evaluate."""
         k_init, k_eval = jax.random.split(key)
         state, metrics = jax.lax.scan(lambda s, _: chunk(s), init(k_init), None, length=num_chunks)
         return state, {**metrics, **evaluate(state, k_eval)}
@@ -622,9 +478,255 @@ def make_train(args: Args, env, eval_env=None) -> TrainFns:
     return TrainFns(init, chunk, evaluate, train, rollout, num_chunks)
 
 
+# ====================== infrastructure: a learner may skip everything below this line ======================
+#
+# How the four scripts (flowrl.py, snqf.py, sac.py, ppo.py) run; everything below is the same code in each of
+# them, bar the arguments' checks (tests/test_layout.py):
+#   * One iteration is one batched env step of num_envs envs, its buffer write and updates_per_step updates
+#     (ppo.py: a rollout of num_steps steps, GAE and update_epochs x num_minibatches updates). `chunk` is one
+#     jitted lax.scan over steps_per_chunk iterations (ppo.py: iterations_per_chunk); `train` composes init,
+#     chunks and evaluate in pure JAX (jax.vmap(train) trains seeds in parallel; so does --num-seeds).
+#   * The off-policy scripts' warm-up lives inside `chunk`: the first learning_starts env steps act uniformly at
+#     random and their updates are discarded, so a single compiled program steps the training envs (MJX
+#     compiles slowly). The delayed-update schedule is read off the scan indices, not the state, so lax.cond
+#     stays a real branch under vmap; hence steps_per_chunk * updates_per_step must be a multiple of
+#     policy_frequency.
+#   * --num-devices: several seeds are split over local devices with jax.shard_map (each device runs its
+#     seeds' whole chunk, no communication); one seed's training envs are split with sharding
+#     annotations and XLA partitions the env step (`batched`). Results equal the one-device run's.
+#   * Non-finite guards: transitions with a non-finite obs/action/reward/next_obs are not written to a replay
+#     buffer (they go to a scratch row) and are counted; RSNorm skips a batch holding a non-finite observation;
+#     an update that yields a non-finite loss or parameter is undone (`nonfinite_guard`: the last good
+#     parameters and optimiser state are kept), its step and quantity recorded, and the Python loop stops (exit
+#     code 1) without checkpointing, so the last checkpoint holds good parameters.
+
+EVAL_KEYS = ("eval/episodic_return", "eval/episodic_length", "eval/success_rate")
+
+
+# ---------------------------------------------------------------------------------------------------
+# Arguments: this script's checks, then those every script shares. They raise ValueError naming the flag.
+# ---------------------------------------------------------------------------------------------------
+
+# Fields a resumed run may change; every other field must match the checkpoint's.
+RESUMABLE_CHANGES = ("num_devices", "total_timesteps", "eval_every", "checkpoint_every",
+                     "time_limit", "resume", "tensorboard", "track", "wandb_project_name")
+# A configuration that runs in minutes on a 2-core CPU (docs/BENCHMARKS.md 7); printed at start on a CPU.
+CPU_DEMO = "--num-envs 16 --num-steps 32 --num-minibatches 4 --hidden 64 --total-timesteps 20480 --eval-every 10240"
+
+
+def validate_args(args: Args) -> None:
+    """Raise ValueError naming the offending flag, before any env is built or anything compiled."""
+    validate_shared_args(args, ("num_steps", "iterations_per_chunk", "update_epochs", "num_minibatches"))
+    _need(0.0 <= args.gae_lambda <= 1.0, f"--gae-lambda must lie in [0, 1], got {args.gae_lambda!r}")
+    _need(math.isfinite(args.clip_coef) and args.clip_coef > 0,
+          f"--clip-coef must be a positive finite number, got {args.clip_coef!r}")
+    _need(math.isfinite(args.ent_coef) and args.ent_coef >= 0,
+          f"--ent-coef must be a finite number >= 0, got {args.ent_coef!r}")
+    _need(math.isfinite(args.vf_coef) and args.vf_coef > 0,
+          f"--vf-coef must be a positive finite number, got {args.vf_coef!r}")
+    _need(math.isfinite(args.max_grad_norm) and args.max_grad_norm > 0,
+          f"--max-grad-norm must be a positive finite number, got {args.max_grad_norm!r}")
+    _need(math.isfinite(args.init_log_std), f"--init-log-std must be finite, got {args.init_log_std!r}")
+    batch = args.num_envs * args.num_steps
+    _need(batch % args.num_minibatches == 0,
+          f"--num-envs * --num-steps ({args.num_envs} * {args.num_steps} = {batch}) must be divisible by "
+          f"--num-minibatches ({args.num_minibatches}): change --num-minibatches or --num-steps")
+    _need(not args.norm_adv or batch // args.num_minibatches >= 2,
+          f"--num-minibatches ({args.num_minibatches}) leaves minibatches of {batch // args.num_minibatches} "
+          "transition(s): --norm-adv needs at least 2 per minibatch")
+
+
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def _need(ok, message: str) -> None:
+    if not ok:
+        raise ValueError(message)
+
+
+def validate_shared_args(args: Args, positive: tuple = ()) -> None:
+    """The checks of the fields every script has, and that the fields `positive` are positive integers."""
+    positive = ("num_seeds", "total_timesteps", "num_envs") + tuple(positive) + (
+        "hidden", "expansion", "critic_blocks", "actor_blocks", "num_eval_envs", "eval_every", "checkpoint_every")
+    for name in positive:
+        value = getattr(args, name)
+        _need(isinstance(value, int) and value > 0, f"{_flag(name)} must be a positive integer, got {value!r}")
+    _need(args.impl in ("auto", "jax", "warp"), f"--impl must be 'auto', 'jax' or 'warp', got {args.impl!r}")
+    _need(args.impl != "warp" or importlib.util.find_spec("warp") is not None,
+          "--impl warp needs MuJoCo Warp, which is not installed: pip install -e '.[warp]' (or pass --impl jax)")
+    _need(isinstance(args.num_devices, int) and 0 <= args.num_devices <= jax.local_device_count(),
+          f"--num-devices must lie in [0, {jax.local_device_count()}] (the local devices; 0: all), "
+          f"got {args.num_devices!r}")
+    if args.num_seeds > 1:
+        _need(args.num_seeds % num_devices(args) == 0,
+              f"--num-seeds ({args.num_seeds}) must be a multiple of the number of devices ({num_devices(args)}): "
+              "every device trains the same number of seeds")
+    else:
+        _need(args.num_envs % num_devices(args) == 0,
+              f"--num-envs ({args.num_envs}) must be a multiple of the number of devices ({num_devices(args)}): "
+              "with one seed, every device steps the same number of its envs")
+    _need(args.eval_max_steps >= 0, f"--eval-max-steps must be >= 0, got {args.eval_max_steps!r}")
+    _need(isinstance(args.time_limit, (int, float)) and math.isfinite(args.time_limit) and args.time_limit >= 0,
+          f"--time-limit must be a finite number of seconds >= 0 (0: no limit), got {args.time_limit!r}")
+    if args.track:  # here, before any env is built or anything compiled; run() imports it again to log
+        try:
+            import wandb  # noqa: F401
+        except ImportError:
+            raise ValueError("--track needs Weights & Biases, which is not installed: pip install wandb "
+                             "(or leave out --track)") from None
+    _need(math.isfinite(args.learning_rate) and args.learning_rate > 0,
+          f"--learning-rate must be a positive finite number, got {args.learning_rate!r}")
+    _need(0.0 <= args.gamma <= 1.0, f"--gamma must lie in [0, 1], got {args.gamma!r}")
+    _need(args.network in NETWORKS, f"--network must be one of {sorted(NETWORKS)}, got {args.network!r}")
+    _need(args.obs_clip > 0, f"--obs-clip must be positive, got {args.obs_clip!r}")
+
+
+# ---------------------------------------------------------------------------------------------------
+# The non-finite guard, and the names of what it checks.
+# ---------------------------------------------------------------------------------------------------
+
+def _all_finite(tree) -> jax.Array:
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)]))
+
+
+def _masked_mean(values: jax.Array, mask: jax.Array) -> jax.Array:
+    """Mean of values where mask; NaN (a blank CSV cell) where there is none."""
+    count = jnp.sum(mask)
+    return jnp.sum(jnp.where(mask, values, 0.0)) / jnp.where(count > 0, count, jnp.nan)
+
+
+def guard_names(update_fn: Callable, init_learner: Callable, *inputs) -> list:
+    """What nonfinite_guard checks, read off one abstract update_fn(learner, *inputs) -> (learner, metrics, ...):
+    every metric's name, then params/<name> of every network."""
+    learner = jax.eval_shape(init_learner, jax.random.PRNGKey(0))
+    metrics = jax.eval_shape(update_fn, learner, *inputs)[1:]
+    return sorted({name for m in metrics for name in m}) + [f"params/{name}" for name in sorted(learner.params)]
+
+
+def guard_init(names: list) -> dict:
+    """The guard's fields of a fresh RunnerState: nothing non-finite yet."""
+    zero = jnp.zeros((), jnp.int32)
+    return dict(nonfinite_env_steps=zero, error_step=zero - 1, error={name: jnp.zeros((), bool) for name in names})
+
+
+def nonfinite_guard(args: Args, state, learner, metrics: dict, learning=True):
+    """`state` with `learner`, an update's result, in place of state.learner, unless that update is discarded:
+    where not `learning` (the warm-up), or where one of `metrics` or of the learner's parameters is non-finite;
+    the first such update's global step and quantities are recorded (error_step, error).
+
+    Returns (state, accepted, nonfinite): whether the update was kept, and whether it was rejected as non-finite."""
+    bad = {name: ~jnp.isfinite(v) for name, v in metrics.items()}
+    bad.update({f"params/{name}": ~_all_finite(p) for name, p in learner.params.items()})
+    nonfinite = jnp.any(jnp.stack(list(bad.values()))) & learning
+    accepted = ~nonfinite & learning
+    learner = jax.tree.map(lambda new, old: jnp.where(accepted, new, old), learner, state.learner)
+    first = nonfinite & (state.error_step < 0)
+    state = state._replace(
+        learner=learner,
+        error_step=jnp.where(first, state.step * args.num_envs, state.error_step),
+        error={name: jnp.where(first, bad[name], v) for name, v in state.error.items()})
+    return state, accepted, nonfinite
+
+
+def rsnorm_update_finite(norm: simba.RSNormState, x: jax.Array) -> simba.RSNormState:
+    """simba.rsnorm_update with the batch x, skipped if x holds a non-finite value."""
+    ok = jnp.all(jnp.isfinite(x))
+    return jax.tree.map(lambda new, old: jnp.where(ok, new, old), simba.rsnorm_update(norm, x), norm)
+
+
+def count_nonfinite(state, env_state, dropped=None):
+    """`state` with the env steps that the env flagged info['nonfinite'] counted, and the transitions a replay
+    buffer rejected (`dropped`, the off-policy scripts)."""
+    state = state._replace(
+        nonfinite_env_steps=state.nonfinite_env_steps + jnp.sum(env_state.info["nonfinite"] > 0).astype(jnp.int32))
+    return state if dropped is None else state._replace(nonfinite_transitions=state.nonfinite_transitions + dropped)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Seeds one at a time, episode statistics, and evaluation with Warp's shared buffers.
+# ---------------------------------------------------------------------------------------------------
+
+def seed_by_seed(init_fn: Callable) -> Callable:
+    """init_fn(key), but vmapped over seeds it builds one seed after another (lax.map) instead of batching them:
+    jax 0.10's CPU backend can deadlock on machines with few cores when one jitted program runs several batched
+    QRs, which the orthogonal initialiser uses (see simba.init_ensemble); `batched` initialises seeds one at a
+    time too."""
+    init_fn = jax.custom_batching.custom_vmap(init_fn)
+
+    @init_fn.def_vmap
+    def _(axis_size, in_batched, keys):
+        out = jax.lax.map(init_fn, keys)
+        return out, jax.tree.map(lambda _: True, out)
+    return init_fn
+
+
+def episode_stats(env_state) -> dict:
+    """Sums over the training envs of one batched env step: returns and lengths of the episodes that ended,
+    their number, and the mean of every reward term."""
+    info = env_state.info
+    done = (env_state.terminated + env_state.truncated) > 0
+    return {
+        "return_sum": jnp.sum(jnp.where(done, info["episode_return"], 0.0)),
+        "length_sum": jnp.sum(jnp.where(done, info["episode_length"], 0.0)),
+        "episodes": jnp.sum(done),
+        **{f"reward_terms/{k}": jnp.mean(v) for k, v in info["terms"].items()},
+    }
+
+
+def chunk_metrics(state, stats: dict, nonfinite: jax.Array) -> dict:
+    """charts/* and reward_terms/* of a chunk from its stacked episode_stats, the state's non-finite counters and
+    the guard's per-update `nonfinite` flags."""
+    stats = dict(stats)
+    episodes = jnp.sum(stats.pop("episodes"))
+    per_episode = jnp.where(episodes > 0, episodes, jnp.nan)
+    counters = [name for name in ("nonfinite_transitions", "nonfinite_env_steps") if name in state._fields]
+    return {
+        "charts/episodic_return": jnp.sum(stats.pop("return_sum")) / per_episode,
+        "charts/episodic_length": jnp.sum(stats.pop("length_sum")) / per_episode,
+        "charts/episodes": episodes.astype(jnp.float32),
+        **{f"charts/{name}": getattr(state, name).astype(jnp.float32) for name in counters},
+        "charts/rejected_updates": jnp.sum(nonfinite).astype(jnp.float32),
+        **{k: jnp.mean(v) for k, v in stats.items()},
+    }
+
+
+def evaluate_episodes(args: Args, eval_env, policy: Callable, key: jax.Array) -> dict:
+    """num_eval_envs episodes of at most eval_max_steps steps (0: the env's episode length) with
+    policy(obs, key) -> action; only each env's first episode counts. Steps until all of them have ended."""
+    num_eval, eval_steps = args.num_eval_envs, args.eval_max_steps or eval_env.episode_length
+    k_reset, k_noise = jax.random.split(key)
+
+    def body(carry, k):
+        env_leaves, ret, length, success, finished = carry
+        env_state = with_shared(env_leaves)
+        env_state = jax.vmap(eval_env.step)(env_state, policy(env_state.obs, k))
+        live = ~finished
+        done = (env_state.terminated + env_state.truncated) > 0
+        ret = ret + jnp.where(live, env_state.reward, 0.0)
+        success = jnp.where(live & done, env_state.info["success"] > 0, success)
+        return (split_shared(env_state)[0], ret, length + live, success, finished | done), None
+
+    env_state = jax.vmap(eval_env.reset)(jax.random.split(k_reset, num_eval))
+    # Under a vmap over seeds the loop's predicate differs per seed, so jax.lax.while_loop batches its whole
+    # carry; the buffers that MJX's Warp Data shares among envs must not gain a seed axis (vmap_mapped), so
+    # they stay out of the carry: scratch space and constants, which every step rewrites or only reads.
+    env_leaves, with_shared = split_shared(env_state)
+    zeros = jnp.zeros(num_eval)
+    carry = (env_leaves, zeros, zeros, jnp.zeros(num_eval, bool), jnp.zeros(num_eval, bool))
+    keys = jax.random.split(k_noise, eval_steps)
+    # Stop once every env's first episode has ended: MJX steps are latency-bound at a few envs, and early
+    # in training episodes last tens of steps, not eval_steps.
+    _, (_, ret, length, success, finished) = jax.lax.while_loop(
+        lambda c: (c[0] < eval_steps) & ~jnp.all(c[1][-1]),
+        lambda c: (c[0] + 1, body(c[1], keys[c[0]])[0]), (jnp.zeros((), jnp.int32), carry))
+    success = jnp.where(finished, success, ret >= SUCCESS_RETURN)  # rewards are >= 0 on g1-window-v0
+    return dict(zip(EVAL_KEYS, (jnp.mean(ret), jnp.mean(length), jnp.mean(success.astype(jnp.float32)))))
+
+
 # ---------------------------------------------------------------------------------------------------
 # Checkpoints: one .npz per seed, numpy arrays and a JSON header (no pickle: loading one runs no code), written
-# atomically and checked against the TrainState template (names, shapes, dtypes, finite values) before anything
+# atomically and checked against the RunnerState template (names, shapes, dtypes, finite values) before anything
 # is compiled. Identical in flowrl.py, snqf.py, sac.py and ppo.py (tests/test_checkpoint.py).
 # ---------------------------------------------------------------------------------------------------
 
@@ -666,7 +768,7 @@ def _write_npz(path: str, arrays: dict) -> None:
         os.fsync(f.fileno())
 
 
-def save_checkpoint(path: str, args: Args, state: TrainState, seed_index: int, run_names: list, global_step: int,
+def save_checkpoint(path: str, args: Args, state: RunnerState, seed_index: int, run_names: list, global_step: int,
                     replace: bool = True) -> str:
     """Write seed `seed_index` of `state` (a leading seed axis on every leaf) to `path`: an .npz of its arrays,
     named by key path, and a JSON header: format, script, args, seed_index, run_names, global_step and every
@@ -691,7 +793,7 @@ def save_checkpoint(path: str, args: Args, state: TrainState, seed_index: int, r
     return tmp
 
 
-def save_checkpoints(paths: list, args: Args, state: TrainState, run_names: list, global_step: int) -> None:
+def save_checkpoints(paths: list, args: Args, state: RunnerState, run_names: list, global_step: int) -> None:
     """Every seed's checkpoint (paths[i] for seed i): all written and fsynced first, then all renamed, so that a
     run killed while writing them leaves the previous set whole (a kill between two renames, microseconds apart,
     would leave seeds at two steps, which check_checkpoints refuses naming both)."""
@@ -832,7 +934,7 @@ def check_checkpoints(path: str, args: Args | None = None) -> list:
     return found
 
 
-def load_checkpoints(path: str, template: TrainState, args: Args | None = None):
+def load_checkpoints(path: str, template: RunnerState, args: Args | None = None):
     """Load `path` and its sibling seeds' checkpoints (check_checkpoints) and stack them on the template's
     structure (jax.eval_shape of the vmapped init: a leading seed axis). Every array must have the template's name,
     shape and dtype and finite values (_finite); the replay buffer may be absent (zeros then). Headers are all
@@ -1011,15 +1113,17 @@ def place_seeds(tree, mesh):
 
 @functools.cache
 def batched(fns: TrainFns, mesh=None):
-    """init, chunk and evaluate over a leading seed axis, jitted (cached per make_train result).
+    """init, chunk and evaluate over a leading seed axis, jitted (cached per make_train result). The Python
+    loop of an off-policy script warms up through `chunk` (its first iterations act randomly): one compiled
+    program steps the envs.
 
     With a "seeds" mesh, jax.shard_map gives every device the whole chunk (envs, buffer, updates) of its own
     seeds, with no communication. With an "envs" mesh (one seed), the training envs are split over the devices
     and the rest replicated; XLA partitions the env step (impl "jax" only). Results match one device."""
-    donate = () if jax.default_backend() == "cpu" else (0,)  # donation saves the state's copy on GPU
+    donate = () if jax.default_backend() == "cpu" else (0,)  # donation saves a copy of the state on GPU
     init_one = jax.jit(fns.init)
 
-    def init(keys):  # seed by seed, not vmapped: see init_params
+    def init(keys):  # seed by seed, not vmapped: see seed_by_seed
         return place_seeds(jax.tree.map(lambda *x: jnp.stack(x), *[init_one(k) for k in keys]), mesh)
 
     def split(f):
@@ -1059,7 +1163,8 @@ def over_seeds(f):
 
 
 def run(args: Args, env, eval_env=None, fns: TrainFns | None = None, started: float | None = None) -> int:
-    """Train args.num_seeds seeds; returns the process exit code (1 after a non-finite update).
+    """Train args.num_seeds seeds; returns the process exit code (1 after a non-finite update). charts/SPS
+    counts env steps per second of chunk time only (no evaluation or checkpoints), from the second chunk on.
 
     `fns` may pass a make_train result to reuse its compiled code (tests); it must come from the same
     env and args up to the loop-level fields (total_timesteps, eval/checkpoint cadence, resume). `started` is
@@ -1074,10 +1179,12 @@ def run(args: Args, env, eval_env=None, fns: TrainFns | None = None, started: fl
 
     if args.resume:
         # Every array checked against the template before anything is compiled or written.
-        state, saved, _ = load_checkpoints(args.resume, jax.eval_shape(jax.vmap(fns.init), keys), args)
+        state, saved, has_buffer = load_checkpoints(args.resume, jax.eval_shape(jax.vmap(fns.init), keys), args)
         state = place_seeds(state, mesh)
         run_names, global_step = saved["run_names"], saved["global_step"]
         print(f"resumed {', '.join(run_names)} at global step {global_step:,}")
+        if not has_buffer and "warmup_until" in state._fields:  # refill the buffer in a warm-up; these steps count
+            state = state._replace(warmup_until=state.step + fns.warmup_steps)
     else:
         stamp = int(time.time())
         run_names = [f"{args.exp_name}__{s}__{stamp}" for s in seeds]
@@ -1090,6 +1197,8 @@ def run(args: Args, env, eval_env=None, fns: TrainFns | None = None, started: fl
     params = jax.tree.map(lambda x: x[0], state.learner.params)
     print("parameters: " + ", ".join(f"{name} {simba.num_params(p):,}" for name, p in params.items())
           + f" (total {simba.num_params(params):,})")
+    if "warmup_until" in state._fields and int(state.warmup_until[0]) > int(state.step[0]):
+        print(f"warm-up: uniform-random actions until global step {int(state.warmup_until[0]) * args.num_envs:,}")
     if global_step >= args.total_timesteps:
         print(f"nothing to do: the checkpoint is at {global_step:,} >= --total-timesteps {args.total_timesteps:,}")
         return 0

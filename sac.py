@@ -2,13 +2,23 @@
 
 Haarnoja et al. 2018, "Soft Actor-Critic: Off-Policy Maximum Entropy Deep Reinforcement Learning with a
 Stochastic Actor", arXiv 1801.01290; automatic temperature: Haarnoja et al. 2018b, "Soft Actor-Critic
-Algorithms and Applications", arXiv 1812.05905. The baseline of the source study (docs/TASK.md).
+Algorithms and Applications", arXiv 1812.05905 ("the papers"). The baseline of the source study (docs/TASK.md).
+
+    init; then, iteration after iteration, with all num_envs envs at once:
+      collect                one env step, a ~ pi(s) (uniform-random in the warm-up), into the buffer
+      updates_per_step times, on a fresh minibatch (`update`):
+        critic_loss          Adam step on the twin critic Q                                    2018b Eq. 5
+        every policy_frequency-th update:
+          actor_loss         Adam step on the actor                                            2018b Eq. 7
+          alpha_loss         Adam step on log_alpha (--autotune)                               2018b Eq. 18
+          Polyak             Q' <- (1 - rate) Q' + rate Q
+    evaluate every eval_every env steps (a = tanh(mu))
 
 Policy: a tanh-squashed Gaussian. The actor (SimBa, 2 blocks, input s) outputs mean mu and o; CleanRL's
 bound log_std = lo + (hi - lo) (tanh(o) + 1) / 2 keeps log_std in [lo, hi] = [-5, 2]. Sampling is
-reparameterised: u = mu + exp(log_std) eps, eps ~ N(0, I), a = tanh(u), and (change of variables)
-    log pi(a|s) = sum_j [ log N(u_j; mu_j, exp(log_std_j)^2) - log(1 - tanh(u_j)^2) ],
-    log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u))            (exact, finite for any u).
+reparameterised: x = mu + exp(log_std) eps, eps ~ N(0, I), a = tanh(x), and (change of variables)
+    log pi(a|s) = sum_j [ log N(x_j; mu_j, exp(log_std_j)^2) - log(1 - tanh(x_j)^2) ],
+    log(1 - tanh(x)^2) = 2 (log 2 - x - softplus(-2x))            (exact, finite for any x).
 Critic (twin Q, target Q'):   y = r + gamma (1 - terminated) (min_i Q'_i(s', a') - alpha log pi(a'|s')),
                               a' ~ pi(s');  sum_i MSE(Q_i, y)                                     (2018b Eq. 5)
 Actor:                        mean(alpha log pi(a|s) - min_i Q_i(s, a)), a ~ pi(s) reparameterised  (2018b Eq. 7)
@@ -16,7 +26,9 @@ Temperature:                  mean(-alpha (log pi(a|s) + H_target)), alpha = exp
                               H_target = -action_dim (37 on g1-window-v0), log pi gradient-stopped (2018b Eq. 18)
 Three parameter sets: actor, twin critic (+ its target), log_alpha.
 
-How this differs from flowrl.py (everything else is the same code):
+"The reference JAX code" is the source study's SAC, HumanoidBench's (KshitijBhat/humanoid-bench,
+jaxrl_m/examples/mujoco/sac.py); CleanRL's is sac_continuous_action.py. docs/ALGORITHMS.md section 4 has their
+hyperparameters. How this differs from flowrl.py (everything else is the same code):
   * Gaussian policy in place of the flow: no velocity field, flow steps or CFM term, no Q_beta* / V_beta*;
     the entropy term enters the critic target and the actor loss, and alpha is learnt.
   * Targets: the same `target_update_rate` flag with the same convention (target <- (1 - rate) target
@@ -31,24 +43,15 @@ How this differs from flowrl.py (everything else is the same code):
   * The temperature loss reuses log pi of the actor step's sample (taken before the actor's optimiser
     step, as softlearning); CleanRL re-samples after it. One Adam learning rate (3e-4) for every
     parameter set, as Haarnoja et al.; CleanRL uses 1e-3 for the critic and alpha.
+  * H_target = -action_dim, as the papers; the reference JAX code uses -action_dim / 2 (--target-entropy -18.5).
 
-Shared implementation choices (identical in flowrl.py):
+Shared choices (identical in flowrl.py):
   * Bootstrapping stops only at termination; time-limit truncations bootstrap from final_obs.
   * Observations are stored raw and normalised at use with RSNorm (SimBa), which is updated with
-    every collected batch (skipped for a batch holding a non-finite observation).
-  * One iteration = one batched step of `num_envs` envs + buffer write + `updates_per_step` updates;
-    `chunk` is one jitted lax.scan over `steps_per_chunk` iterations, `train` composes init, warmup,
-    chunks and evaluate in pure JAX (jax.vmap(train) trains seeds in parallel; so does --num-seeds).
-    Warm-up lives inside `chunk`: the first learning_starts env steps act uniformly at random and their
-    updates are discarded, so a single compiled program steps the training envs (MJX compiles slowly).
-    The delayed-update schedule is read off the scan indices, not the state, so lax.cond stays a real
-    branch under vmap; hence steps_per_chunk * updates_per_step must be a multiple of policy_frequency.
-  * --num-devices: several seeds are split over local devices with jax.shard_map (each device runs its
-    seeds' whole chunk, no communication); one seed's training envs are split with sharding
-    annotations and XLA partitions the env step (`batched`). Results equal the one-device run's.
-  * Non-finite guards: transitions with a non-finite obs/action/reward/next_obs are not written (they go
-    to a scratch row) and are counted; an update that yields a non-finite loss or parameter is undone,
-    its step and quantity recorded, and the Python loop stops (exit code 1) without checkpointing.
+    every collected batch; the reference codes feed them raw (--no-obs-norm).
+  * num_envs envs and updates_per_step updates per batched env step instead of one env and one update per
+    env step (standard single-env SAC: --num-envs 1 --updates-per-step 1 --batch-size 256).
+How the script runs (scan layout, warm-up, devices, non-finite guards): the notes below the fence line.
 """
 
 import csv
@@ -78,50 +81,6 @@ from g1_window_env import SUCCESS_RETURN, split_shared, vmap_mapped
 
 @dataclass
 class Args:
-    exp_name: str = os.path.splitext(os.path.basename(__file__))[0]
-    """experiment name; each seed logs to runs/<exp_name>__<seed>__<unix time>/"""
-    seed: int = 1
-    """seed of the first run; --num-seeds K trains seeds seed .. seed+K-1"""
-    num_seeds: int = 1
-    """seeds trained at once with jax.vmap (each logs and checkpoints to its own run dir)"""
-    num_devices: int = 1
-    """local devices to split the work over (0: all of them). Several seeds: --num-seeds must be a multiple of it,
-    each device trains its own seeds (envs, buffers, parameters; jax.shard_map). One seed: its training envs
-    are split over the devices, the rest replicated (--num-envs a multiple of it; impl jax only)"""
-    impl: str = "auto"
-    """MJX implementation for g1_window_env.EnvConfig: "auto" (warp on GPU when installed, else jax), "jax", "warp" """
-    total_timesteps: int = 2_000_000
-    """env steps per seed, random warm-up included (the last chunk may overshoot by less than one chunk)"""
-    num_envs: int = 1024
-    """parallel training envs per seed. Standard single-env SAC (one env, 1 update per env step, batch 256,
-    as Haarnoja et al. and CleanRL): --num-envs 1 --updates-per-step 1 --batch-size 256"""
-    updates_per_step: int = 16
-    """gradient updates per batched env step; the update-to-data ratio is updates_per_step / num_envs
-    (reference: 1 / 1). Defaults give each transition 16 * 1024 / 1024 = 16 sampled uses (reference: 256);
-    they were chosen for wall-clock on one GPU (docs/BENCHMARKS.md section 4), not tuned for return"""
-    batch_size: int = 1024
-    """minibatch size of every update (reference: 256)"""
-    steps_per_chunk: int = 50
-    """batched env steps per jitted chunk (one lax.scan); one CSV row and progress line per chunk"""
-    buffer_size: int = 1_000_000
-    """replay capacity per seed (circular, on device)"""
-    recent_fraction: float = 0.0
-    """fraction of every minibatch drawn from the newest --recent-window transitions, the rest uniformly from the
-    whole buffer (FlowRL's reference codes: 0.2 of the newest 2048; 0: uniform)"""
-    recent_window: int = 2048
-    """number of newest transitions that --recent-fraction draws from (FlowRL's reference codes: 2048)"""
-    learning_starts: int = 5000
-    """env steps of uniform-random actions before learning starts (rounded up to whole batched steps)"""
-    learning_rate: float = 3e-4
-    """Adam learning rate of every network"""
-    gamma: float = 0.99
-    """discount factor"""
-    policy_frequency: int = 1
-    """critic updates per actor update; the temperature and target networks are updated together with
-    the actor (Haarnoja et al.: 1; CleanRL's delayed variant: 2)"""
-    target_update_rate: float = 0.005
-    """Polyak factor, flowrl.py's convention: target <- (1 - rate) target + rate online, once per actor
-    update; the default is SAC's standard tau = 0.005 (flowrl.py: 0.95 every 2 critic updates)"""
     network: str = "simba"
     """network family: "simba" (residual SimBa blocks, docs/ALGORITHMS.md 3) or "plain" (the original FlowRL MLPs)"""
     hidden: int = 512
@@ -142,11 +101,56 @@ class Args:
     """learn alpha towards the target entropy (Haarnoja et al. 2018b); --no-autotune keeps alpha = init_alpha"""
     target_entropy: float | None = None
     """target entropy of the temperature loss; None means -action_dim (-37 on g1-window-v0)"""
-    obs_clip: float = 10.0
-    """RSNorm-normalised observations are clipped to +-obs_clip"""
+    learning_rate: float = 3e-4
+    """Adam learning rate of every network (Haarnoja et al.: 3e-4)"""
+    gamma: float = 0.99
+    """discount factor"""
+    policy_frequency: int = 1
+    """critic updates per actor update; the temperature and target networks are updated together with
+    the actor (Haarnoja et al.: 1; CleanRL's delayed variant: 2)"""
+    target_update_rate: float = 0.005
+    """Polyak factor, flowrl.py's convention: target <- (1 - rate) target + rate online, once per actor
+    update; the default is SAC's standard tau = 0.005 (flowrl.py: 0.95 every 2 critic updates)"""
     obs_norm: bool = True
     """normalise observations with RSNorm (SimBa) before every network; --no-obs-norm feeds raw observations,
     as the reference codes"""
+    obs_clip: float = 10.0
+    """RSNorm-normalised observations are clipped to +-obs_clip"""
+    num_envs: int = 1024
+    """parallel training envs per seed. Standard single-env SAC (one env, 1 update per env step, batch 256,
+    as Haarnoja et al. and CleanRL): --num-envs 1 --updates-per-step 1 --batch-size 256"""
+    updates_per_step: int = 16
+    """gradient updates per batched env step; the update-to-data ratio is updates_per_step / num_envs
+    (reference: 1 / 1; this default: docs/BENCHMARKS.md section 4)"""
+    batch_size: int = 1024
+    """minibatch size of every update (reference: 256)"""
+    buffer_size: int = 1_000_000
+    """replay capacity per seed (circular, on device)"""
+    recent_fraction: float = 0.0
+    """fraction of every minibatch drawn from the newest --recent-window transitions, the rest uniformly from the
+    whole buffer (FlowRL's reference codes: 0.2 of the newest 2048; 0: uniform)"""
+    recent_window: int = 2048
+    """number of newest transitions that --recent-fraction draws from (FlowRL's reference codes: 2048)"""
+    learning_starts: int = 5000
+    """length of the warm-up in env steps: uniform-random actions, no updates (rounded up to whole batched steps;
+    the reference JAX code: 5000)"""
+    # --- run and scale -------------------------------------------------------------------------------------
+    exp_name: str = os.path.splitext(os.path.basename(__file__))[0]
+    """experiment name; each seed logs to runs/<exp_name>__<seed>__<unix time>/"""
+    seed: int = 1
+    """seed of the first run; --num-seeds K trains seeds seed .. seed+K-1"""
+    num_seeds: int = 1
+    """seeds trained at once with jax.vmap (each logs and checkpoints to its own run dir)"""
+    num_devices: int = 1
+    """local devices to split the work over (0: all of them). Several seeds: --num-seeds must be a multiple of it,
+    each device trains its own seeds (envs, buffers, parameters; jax.shard_map). One seed: its training envs
+    are split over the devices, the rest replicated (--num-envs a multiple of it; impl jax only)"""
+    impl: str = "auto"
+    """MJX implementation for g1_window_env.EnvConfig: "auto" (warp on GPU when installed, else jax), "jax", "warp" """
+    total_timesteps: int = 2_000_000
+    """env steps per seed, the warm-up included (the last chunk may overshoot by less than one chunk)"""
+    steps_per_chunk: int = 50
+    """batched env steps per jitted chunk (one lax.scan); one CSV row and progress line per chunk"""
     num_eval_envs: int = 16
     """parallel evaluation episodes per seed (only each env's first episode counts)"""
     eval_every: int = 100_000
@@ -157,13 +161,13 @@ class Args:
     """evaluate with the deterministic action tanh(mean); otherwise sample from the policy like training"""
     checkpoint_every: int = 500_000
     """write runs/<run_name>/checkpoint.npz every this many env steps, and at the end"""
+    save_buffer: bool = True
+    """include the replay buffer in checkpoints (about 1 GB per seed at the defaults); without it a
+    resumed run refills the buffer with a warm-up of learning_starts random-action steps, which count as env steps"""
     time_limit: float = 0.0
     """stop once this many seconds have passed since the command started (env build, compilation included; 0: no limit),
     after the chunk that crosses it and with a last evaluation and checkpoint, so that a job under a
     wall-clock limit ends cleanly and --resume continues it; also a fixed wall-clock budget per run"""
-    save_buffer: bool = True
-    """include the replay buffer in checkpoints (about 1 GB per seed at the defaults); without it a
-    resumed run refills the buffer with learning_starts random-action steps, which count as env steps"""
     resume: str | None = None
     """path of a checkpoint.npz to continue from (same args; total_timesteps, eval_every,
     checkpoint_every, time_limit and save_buffer may change); appends to the same metrics.csv, after dropping
@@ -176,92 +180,12 @@ class Args:
     """the Weights & Biases project of --track"""
 
 
-# Fields a resumed run may change; every other field must match the checkpoint's.
-RESUMABLE_CHANGES = ("num_devices", "total_timesteps", "eval_every", "checkpoint_every",
-                     "time_limit", "save_buffer", "resume", "tensorboard", "track", "wandb_project_name")
-NETWORKS = {"simba": ("simba", "simba"), "plain": ("plain_critic", "plain_actor")}  # (critic kind, actor kind)
-EVAL_KEYS = ("eval/episodic_return", "eval/episodic_length", "eval/success_rate")
-# A configuration that runs in minutes on a 2-core CPU (docs/BENCHMARKS.md 7); printed at start on a CPU.
-CPU_DEMO = ("--num-envs 16 --updates-per-step 2 --batch-size 256 --steps-per-chunk 50 --hidden 64 --total-timesteps 30000 "
-            "--eval-every 10000")
-
-
-def _flag(name: str) -> str:
-    return "--" + name.replace("_", "-")
-
-
-def validate_args(args: Args) -> None:
-    """Raise ValueError naming the offending flag, before any env is built or anything compiled."""
-
-    def need(ok, message):
-        if not ok:
-            raise ValueError(message)
-
-    positive = ["num_seeds", "total_timesteps", "num_envs", "updates_per_step", "batch_size", "steps_per_chunk",
-                "buffer_size", "recent_window", "policy_frequency", "hidden", "expansion", "critic_blocks",
-                "actor_blocks", "num_eval_envs", "eval_every", "checkpoint_every"]
-    for name in positive:
-        value = getattr(args, name)
-        need(isinstance(value, int) and value > 0, f"{_flag(name)} must be a positive integer, got {value!r}")
-    need(args.impl in ("auto", "jax", "warp"), f"--impl must be 'auto', 'jax' or 'warp', got {args.impl!r}")
-    need(args.impl != "warp" or importlib.util.find_spec("warp") is not None,
-         "--impl warp needs MuJoCo Warp, which is not installed: pip install -e '.[warp]' (or pass --impl jax)")
-    need(isinstance(args.num_devices, int) and 0 <= args.num_devices <= jax.local_device_count(),
-         f"--num-devices must lie in [0, {jax.local_device_count()}] (the local devices; 0: all), "
-         f"got {args.num_devices!r}")
-    if args.num_seeds > 1:
-        need(args.num_seeds % num_devices(args) == 0,
-             f"--num-seeds ({args.num_seeds}) must be a multiple of the number of devices ({num_devices(args)}): "
-             "every device trains the same number of seeds")
-    else:
-        need(args.num_envs % num_devices(args) == 0,
-             f"--num-envs ({args.num_envs}) must be a multiple of the number of devices ({num_devices(args)}): "
-             "with one seed, every device steps the same number of its envs")
-    for name in ["learning_starts", "eval_max_steps"]:
-        need(getattr(args, name) >= 0, f"{_flag(name)} must be >= 0, got {getattr(args, name)!r}")
-    need(isinstance(args.time_limit, (int, float)) and math.isfinite(args.time_limit) and args.time_limit >= 0,
-         f"--time-limit must be a finite number of seconds >= 0 (0: no limit), got {args.time_limit!r}")
-    if args.track:  # here, before any env is built or anything compiled; run() imports it again to log
-        try:
-            import wandb  # noqa: F401
-        except ImportError:
-            raise ValueError("--track needs Weights & Biases, which is not installed: pip install wandb "
-                             "(or leave out --track)") from None
-    need(math.isfinite(args.learning_rate) and args.learning_rate > 0,
-         f"--learning-rate must be a positive finite number, got {args.learning_rate!r}")
-    need(0.0 <= args.gamma <= 1.0, f"--gamma must lie in [0, 1], got {args.gamma!r}")
-    need(0.0 < args.target_update_rate <= 1.0,
-         f"--target-update-rate must lie in (0, 1], got {args.target_update_rate!r}")
-    need(args.network in NETWORKS, f"--network must be one of {sorted(NETWORKS)}, got {args.network!r}")
-    need(args.obs_clip > 0, f"--obs-clip must be positive, got {args.obs_clip!r}")
-    need(isinstance(args.recent_fraction, (int, float)) and 0.0 <= args.recent_fraction <= 1.0,
-         f"--recent-fraction must lie in [0, 1], got {args.recent_fraction!r}")
-    need(args.batch_size <= args.buffer_size,
-         f"--batch-size ({args.batch_size}) exceeds --buffer-size ({args.buffer_size}): lower --batch-size "
-         "or raise --buffer-size")
-    need(args.num_envs <= args.buffer_size,
-         f"--num-envs ({args.num_envs}) exceeds --buffer-size ({args.buffer_size}): one batched step must fit")
-    need(args.learning_starts >= args.batch_size,
-         f"--learning-starts ({args.learning_starts}) is smaller than --batch-size ({args.batch_size}): the first "
-         "update would sample a batch from fewer transitions; raise --learning-starts or lower --batch-size")
-    need(args.total_timesteps >= args.learning_starts,
-         f"--total-timesteps ({args.total_timesteps}) is smaller than --learning-starts ({args.learning_starts}): "
-         "raise --total-timesteps or lower --learning-starts")
-    need((args.steps_per_chunk * args.updates_per_step) % args.policy_frequency == 0,
-         f"--steps-per-chunk * --updates-per-step ({args.steps_per_chunk} * {args.updates_per_step}) must be a "
-         f"multiple of --policy-frequency ({args.policy_frequency}): change --steps-per-chunk")
-    # SAC's own hyperparameters
-    need(math.isfinite(args.log_std_min) and math.isfinite(args.log_std_max) and args.log_std_min < args.log_std_max,
-         f"--log-std-min ({args.log_std_min}) and --log-std-max ({args.log_std_max}) need finite min < max")
-    need(math.isfinite(args.init_alpha) and args.init_alpha > 0,
-         f"--init-alpha must be a positive finite number, got {args.init_alpha!r}")
-    need(args.target_entropy is None or math.isfinite(args.target_entropy),
-         f"--target-entropy must be a finite number (or None for -action_dim), got {args.target_entropy!r}")
-
-
 # ---------------------------------------------------------------------------------------------------
 # Networks. Twin critics are one stacked parameter tree (simba.init_ensemble) evaluated under vmap.
 # ---------------------------------------------------------------------------------------------------
+
+NETWORKS = {"simba": ("simba", "simba"), "plain": ("plain_critic", "plain_actor")}  # (critic kind, actor kind)
+
 
 def init_params(key: jax.Array, args: Args, obs_size: int, action_size: int) -> dict:
     """SAC's parameters: the Gaussian actor (mean and log_std heads), twin critic Q and log_alpha."""
@@ -293,12 +217,12 @@ def gaussian_params(actor_params: dict, obs, log_std_bounds: tuple, apply_fn: Ca
     return mean, lo + 0.5 * (hi - lo) * (jnp.tanh(o) + 1.0)
 
 
-def tanh_gaussian_log_prob(mean: jax.Array, log_std: jax.Array, u: jax.Array) -> jax.Array:
-    """log pi(tanh(u)) for a pre-tanh sample u of N(mean, exp(log_std)^2), summed over the last axis:
-    Gaussian log-density minus sum log(1 - tanh(u)^2), the latter as 2 (log 2 - u - softplus(-2u))."""
-    z = (u - mean) * jnp.exp(-log_std)
+def tanh_gaussian_log_prob(mean: jax.Array, log_std: jax.Array, pre_tanh: jax.Array) -> jax.Array:
+    """log pi(tanh(x)) for a pre-tanh sample x of N(mean, exp(log_std)^2), summed over the last axis:
+    Gaussian log-density minus sum log(1 - tanh(x)^2), the latter as 2 (log 2 - x - softplus(-2x))."""
+    z = (pre_tanh - mean) * jnp.exp(-log_std)
     log_normal = -0.5 * jnp.square(z) - log_std - 0.5 * math.log(2.0 * math.pi)
-    log_det = 2.0 * (math.log(2.0) - u - jax.nn.softplus(-2.0 * u))
+    log_det = 2.0 * (math.log(2.0) - pre_tanh - jax.nn.softplus(-2.0 * pre_tanh))
     return jnp.sum(log_normal - log_det, -1)
 
 
@@ -307,25 +231,37 @@ def sample_action(actor_params: dict, obs, noise, log_std_bounds: tuple, apply_f
 
     noise = 0 gives the deterministic action tanh(mean)."""
     mean, log_std = gaussian_params(actor_params, obs, log_std_bounds, apply_fn)
-    u = mean + jnp.exp(log_std) * noise
-    return jnp.tanh(u), tanh_gaussian_log_prob(mean, log_std, u)
+    pre_tanh = mean + jnp.exp(log_std) * noise
+    return jnp.tanh(pre_tanh), tanh_gaussian_log_prob(mean, log_std, pre_tanh)
 
 
-def critic_loss(critic_params, target_critic_params, actor_params, alpha, obs, action, reward, next_obs, terminated,
-                next_noise, gamma: float, log_std_bounds: tuple):
+# ---------------------------------------------------------------------------------------------------
+# Losses: pure functions of the parameters, a minibatch, the random draws and `args` (static numbers).
+# ---------------------------------------------------------------------------------------------------
+
+class Batch(NamedTuple):
+    obs: jax.Array         # (B, obs_size); normalised where the losses see it
+    action: jax.Array      # (B, action_size) squashed actions in [-1, 1]
+    reward: jax.Array      # (B,)
+    next_obs: jax.Array    # (B, obs_size) final_obs, the next observation before any auto-reset
+    terminated: jax.Array  # (B,)
+
+
+def critic_loss(critic_params, target_critic_params, actor_params, alpha, batch: Batch, next_noise, args: Args):
     """sum_i mean (Q_i(s, a) - y)^2, y = r + gamma (1 - terminated) (min_i Q'_i(s', a') - alpha log pi(a'|s')),
     a' ~ pi(s') drawn with `next_noise`."""
-    next_action, next_log_pi = sample_action(actor_params, next_obs, next_noise, log_std_bounds)
-    next_q = jnp.min(q_values(target_critic_params, next_obs, next_action), 0) - alpha * next_log_pi
-    target_q = jax.lax.stop_gradient(reward + gamma * (1.0 - terminated) * next_q)
-    q = q_values(critic_params, obs, action)
+    bounds = (args.log_std_min, args.log_std_max)
+    next_action, next_log_pi = sample_action(actor_params, batch.next_obs, next_noise, bounds)
+    next_q = jnp.min(q_values(target_critic_params, batch.next_obs, next_action), 0) - alpha * next_log_pi
+    target_q = jax.lax.stop_gradient(batch.reward + args.gamma * (1.0 - batch.terminated) * next_q)
+    q = q_values(critic_params, batch.obs, batch.action)
     return jnp.sum(jnp.mean(jnp.square(q - target_q), -1)), jnp.mean(q)
 
 
-def actor_loss(actor_params, critic_params, alpha, obs, noise, log_std_bounds: tuple):
+def actor_loss(actor_params, critic_params, alpha, batch: Batch, noise, args: Args):
     """mean(alpha log pi(a|s) - min_i Q_i(s, a)), a ~ pi(s) reparameterised with `noise`; aux: log pi (B,)."""
-    action, log_pi = sample_action(actor_params, obs, noise, log_std_bounds)
-    q_pi = jnp.min(q_values(critic_params, obs, action), 0)
+    action, log_pi = sample_action(actor_params, batch.obs, noise, (args.log_std_min, args.log_std_max))
+    q_pi = jnp.min(q_values(critic_params, batch.obs, action), 0)
     return jnp.mean(alpha * log_pi - q_pi), log_pi
 
 
@@ -370,9 +306,9 @@ def buffer_add(buffer: Buffer, obs, action, reward, next_obs, terminated):
 
 
 def buffer_sample(buffer: Buffer, key: jax.Array, batch_size: int, recent_fraction: float = 0.0,
-                  recent_window: int = 2048):
+                  recent_window: int = 2048) -> Batch:
     """round(recent_fraction * batch_size) rows among the newest min(recent_window, size) ones, the rest uniform
-    among the filled ones: (obs, action, reward, next_obs, terminated)."""
+    among the filled ones."""
     n_recent = round(recent_fraction * batch_size)  # static
     if n_recent == 0:
         idx = jax.random.randint(key, (batch_size,), 0, buffer.size)
@@ -382,7 +318,7 @@ def buffer_sample(buffer: Buffer, key: jax.Array, batch_size: int, recent_fracti
         back = jax.random.randint(k_recent, (n_recent,), 0, jnp.minimum(recent_window, buffer.size))
         capacity = buffer.reward.shape[0] - 1
         idx = jnp.concatenate([uniform, (buffer.ptr - 1 - back) % capacity])  # row ptr - 1 is the newest
-    return buffer.obs[idx], buffer.action[idx], buffer.reward[idx], buffer.next_obs[idx], buffer.terminated[idx]
+    return Batch(buffer.obs[idx], buffer.action[idx], buffer.reward[idx], buffer.next_obs[idx], buffer.terminated[idx])
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -401,34 +337,32 @@ def adam_step(tx, learner: Learner, name: str, grads) -> Learner:
                             opt_state={**learner.opt_state, name: opt})
 
 
-def update(args: Args, tx, learner: Learner, batch, key: jax.Array, do_policy: jax.Array):
+def update(args: Args, tx, learner: Learner, batch: Batch, key: jax.Array, do_policy: jax.Array):
     """Critic updates every call; actor, temperature and Polyak target updates where do_policy. Obs in `batch`
     are normalised.
 
     Returns (learner, metrics, policy_metrics); policy_metrics are zeros where do_policy is False."""
-    obs, action, reward, next_obs, terminated = batch
     k_next, k_pi = jax.random.split(key)
-    p, tp = learner.params, learner.target_params
-    bounds = (args.log_std_min, args.log_std_max)
-    target_entropy = -action.shape[-1] if args.target_entropy is None else args.target_entropy
-    alpha = jnp.exp(p["alpha"]["log_alpha"])
+    params, targets, shape = learner.params, learner.target_params, batch.action.shape
+    target_entropy = -shape[-1] if args.target_entropy is None else args.target_entropy
+    alpha = jnp.exp(params["alpha"]["log_alpha"])
     (qf_loss, qf_values), grads = jax.value_and_grad(critic_loss, has_aux=True)(
-        p["critic"], tp["critic"], p["actor"], alpha, obs, action, reward, next_obs, terminated,
-        jax.random.normal(k_next, action.shape), args.gamma, bounds)
+        params["critic"], targets["critic"], params["actor"], alpha, batch, jax.random.normal(k_next, shape), args)
     learner = adam_step(tx, learner, "critic", grads)
     metrics = {"losses/qf_loss": qf_loss, "losses/qf_values": qf_values}
 
     def policy_step(learner):
-        p = learner.params
+        params = learner.params
         (loss, log_pi), grads = jax.value_and_grad(actor_loss, has_aux=True)(
-            p["actor"], p["critic"], alpha, obs, jax.random.normal(k_pi, action.shape), bounds)
+            params["actor"], params["critic"], alpha, batch, jax.random.normal(k_pi, shape), args)
         learner = adam_step(tx, learner, "actor", grads)
-        a_loss, grads = jax.value_and_grad(alpha_loss)(p["alpha"], log_pi, target_entropy)
+        a_loss, grads = jax.value_and_grad(alpha_loss)(params["alpha"], log_pi, target_entropy)
         if args.autotune:
             learner = adam_step(tx, learner, "alpha", grads)
         rate = args.target_update_rate
-        targets = {name: jax.tree.map(lambda t, o: (1.0 - rate) * t + rate * o, learner.target_params[name],
-                                      learner.params[name]) for name in learner.target_params}
+        targets = {name: jax.tree.map(lambda target, online: (1.0 - rate) * target + rate * online,
+                                      learner.target_params[name], learner.params[name])
+                   for name in learner.target_params}
         return learner._replace(target_params=targets), {
             "losses/actor_loss": loss, "losses/alpha_loss": a_loss, "losses/alpha": alpha,
             "losses/entropy": -jnp.mean(log_pi)}
@@ -442,17 +376,17 @@ def update(args: Args, tx, learner: Learner, batch, key: jax.Array, do_policy: j
 
 
 # ---------------------------------------------------------------------------------------------------
-# Training: init, warmup, chunk, evaluate, train.
+# Training: init, collect, learn, chunk, evaluate, train.
 # ---------------------------------------------------------------------------------------------------
 
-class TrainState(NamedTuple):
+class RunnerState(NamedTuple):
     learner: Learner
     obs_norm: simba.RSNormState
     buffer: Buffer
     env_state: Any                     # batched EnvState of the training envs
     key: jax.Array
     step: jax.Array                    # () int32 batched env steps so far; global step = step * num_envs
-    random_until: jax.Array            # () int32 batched env steps taken with uniform-random actions, no updates
+    warmup_until: jax.Array            # () int32 batched env steps of warm-up: uniform-random actions, no updates
     nonfinite_transitions: jax.Array   # () int32 transitions rejected by the buffer so far
     nonfinite_env_steps: jax.Array     # () int32 env steps the env flagged info['nonfinite'] so far
     error_step: jax.Array              # () int32 global step of the first rejected update, -1 if none
@@ -460,180 +394,102 @@ class TrainState(NamedTuple):
 
 
 class TrainFns(NamedTuple):
-    init: Callable      # key -> TrainState
-    warmup: Callable    # TrainState -> TrainState: the first warmup_chunks chunks (random actions, then learning)
-    chunk: Callable     # TrainState -> (TrainState, metrics)
-    evaluate: Callable  # (TrainState, key) -> metrics
-    train: Callable     # key -> (TrainState, metrics of every chunk (warm-up included) and the final evaluation)
-    num_chunks: int     # chunks to reach total_timesteps, warmup included
+    init: Callable      # key -> RunnerState
+    warmup: Callable    # RunnerState -> RunnerState: the first warmup_chunks chunks (random actions, then learning)
+    chunk: Callable     # RunnerState -> (RunnerState, metrics)
+    evaluate: Callable  # (RunnerState, key) -> metrics
+    train: Callable     # key -> (RunnerState, metrics of every chunk (warm-up included) and the final evaluation)
+    num_chunks: int     # chunks to reach total_timesteps, warm-up included
     warmup_chunks: int  # chunks until learning has started
-    warmup_steps: int   # batched env steps with random actions
-
-
-def _all_finite(tree) -> jax.Array:
-    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)]))
-
-
-def _masked_mean(values: jax.Array, mask: jax.Array) -> jax.Array:
-    """Mean of values where mask; NaN (a blank CSV cell) where there is none."""
-    count = jnp.sum(mask)
-    return jnp.sum(jnp.where(mask, values, 0.0)) / jnp.where(count > 0, count, jnp.nan)
+    warmup_steps: int   # batched env steps of warm-up
 
 
 def make_train(args: Args, env, eval_env=None) -> TrainFns:
     """Pure functions for one seed; batch seeds with jax.vmap. `args` is static configuration."""
     eval_env = env if eval_env is None else eval_env
-    obs_size, action_size, n = env.observation_size, env.action_size, args.num_envs
+    obs_size, action_size, num_envs = env.observation_size, env.action_size, args.num_envs
     tx = optax.flatten(optax.adam(args.learning_rate))
-    warmup_steps = math.ceil(args.learning_starts / n)
-    num_chunks = math.ceil(math.ceil(args.total_timesteps / n) / args.steps_per_chunk)
+    warmup_steps = math.ceil(args.learning_starts / num_envs)
+    num_chunks = math.ceil(math.ceil(args.total_timesteps / num_envs) / args.steps_per_chunk)
     warmup_chunks = min(num_chunks, math.ceil(warmup_steps / args.steps_per_chunk))
-    eval_steps = args.eval_max_steps or eval_env.episode_length
     log_std_bounds = (args.log_std_min, args.log_std_max)
 
     def normalize(obs_norm, obs):
         return simba.rsnorm_apply(obs_norm, obs, clip=args.obs_clip) if args.obs_norm else obs
 
-    @jax.custom_batching.custom_vmap
-    def make_learner(key):
+    @seed_by_seed
+    def init_learner(key):
         params = init_params(key, args, obs_size, action_size)
         return Learner(params, {name: params[name] for name in TARGET_NETWORKS},
                        {name: tx.init(p) for name, p in params.items()})
 
-    @make_learner.def_vmap
-    def _(axis_size, in_batched, keys):  # vmapped over seeds: one seed after another (see simba.init_ensemble)
-        learners = jax.lax.map(make_learner, keys)
-        return learners, jax.tree.map(lambda _: True, learners)
-
-    # Names of the quantities the non-finite guard checks, read off one abstract update.
-    learner_shape = jax.eval_shape(make_learner, jax.random.PRNGKey(0))
-    batch_shape = (jnp.zeros((1, obs_size)), jnp.zeros((1, action_size)), jnp.zeros(1), jnp.zeros((1, obs_size)),
-                   jnp.zeros(1))
-    _, m_shape, pm_shape = jax.eval_shape(functools.partial(update, args, tx), learner_shape, batch_shape,
-                                          jax.random.PRNGKey(0), jnp.bool_(True))
-    checked = sorted({**m_shape, **pm_shape}) + [f"params/{name}" for name in sorted(learner_shape.params)]
+    example = Batch(jnp.zeros((1, obs_size)), jnp.zeros((1, action_size)), jnp.zeros(1), jnp.zeros((1, obs_size)),
+                    jnp.zeros(1))
+    guarded = guard_names(functools.partial(update, args, tx), init_learner, example, jax.random.PRNGKey(0),
+                          jnp.bool_(True))
 
     def init(key):
         k_params, k_env, k_state = jax.random.split(key, 3)
         zero = jnp.zeros((), jnp.int32)
-        return TrainState(
-            learner=make_learner(k_params), obs_norm=simba.rsnorm_init(obs_size),
+        return RunnerState(
+            learner=init_learner(k_params), obs_norm=simba.rsnorm_init(obs_size),
             buffer=buffer_init(args.buffer_size, obs_size, action_size),
-            env_state=jax.vmap(env.reset)(jax.random.split(k_env, n)), key=k_state, step=zero,
-            random_until=zero + warmup_steps,
-            nonfinite_transitions=zero, nonfinite_env_steps=zero, error_step=zero - 1,
-            error={name: jnp.zeros((), bool) for name in checked})
+            env_state=jax.vmap(env.reset)(jax.random.split(k_env, num_envs)), key=k_state, step=zero,
+            warmup_until=zero + warmup_steps, nonfinite_transitions=zero, **guard_init(guarded))
 
-    def collect(state: TrainState, key):
-        """One batched env step (random actions during warm-up) + buffer write + RSNorm update."""
+    def collect(state: RunnerState, key):
+        """One batched env step (uniform-random actions in the warm-up) into the buffer; RSNorm updated."""
         obs = state.env_state.obs
-        obs_ok = jnp.all(jnp.isfinite(obs))
-        obs_norm = jax.tree.map(lambda new, old: jnp.where(obs_ok, new, old),
-                                simba.rsnorm_update(state.obs_norm, obs), state.obs_norm)
+        obs_norm = rsnorm_update_finite(state.obs_norm, obs)
         k_random, k_noise = jax.random.split(key)
-        action = jnp.where(state.step < state.random_until,
-                           jax.random.uniform(k_random, (n, action_size), minval=-1.0, maxval=1.0),
+        action = jnp.where(state.step < state.warmup_until,
+                           jax.random.uniform(k_random, (num_envs, action_size), minval=-1.0, maxval=1.0),
                            sample_action(state.learner.params["actor"], normalize(obs_norm, obs),
-                                         jax.random.normal(k_noise, (n, action_size)), log_std_bounds)[0])
+                                         jax.random.normal(k_noise, (num_envs, action_size)), log_std_bounds)[0])
         env_state = jax.vmap(env.step)(state.env_state, action)
         buffer, dropped = buffer_add(state.buffer, obs, action, env_state.reward, env_state.final_obs,
                                      env_state.terminated)
-        info = env_state.info
-        done = (env_state.terminated + env_state.truncated) > 0
-        env_metrics = {
-            "return_sum": jnp.sum(jnp.where(done, info["episode_return"], 0.0)),
-            "length_sum": jnp.sum(jnp.where(done, info["episode_length"], 0.0)),
-            "episodes": jnp.sum(done),
-            **{f"reward_terms/{k}": jnp.mean(v) for k, v in info["terms"].items()},
-        }
-        state = state._replace(
-            obs_norm=obs_norm, buffer=buffer, env_state=env_state, step=state.step + 1,
-            nonfinite_transitions=state.nonfinite_transitions + dropped,
-            nonfinite_env_steps=state.nonfinite_env_steps + jnp.sum(info["nonfinite"] > 0).astype(jnp.int32))
-        return state, env_metrics
+        state = state._replace(obs_norm=obs_norm, buffer=buffer, env_state=env_state, step=state.step + 1)
+        return count_nonfinite(state, env_state, dropped), episode_stats(env_state)
 
-    def guarded_update(state, index):
-        """Update number `index` of the chunk. Discarded during warm-up; undone (and the first occurrence
-        recorded) if a loss or parameter is non-finite."""
+    def learn(state: RunnerState, index):
+        """Update number `index` of the chunk on a fresh minibatch; discarded in the warm-up (nonfinite_guard)."""
         key, k_batch, k_update = jax.random.split(state.key, 3)
-        obs, action, reward, next_obs, terminated = buffer_sample(state.buffer, k_batch, args.batch_size,
-                                                                   args.recent_fraction, args.recent_window)
-        batch = (normalize(state.obs_norm, obs), action, reward, normalize(state.obs_norm, next_obs), terminated)
+        batch = buffer_sample(state.buffer, k_batch, args.batch_size, args.recent_fraction, args.recent_window)
+        batch = batch._replace(obs=normalize(state.obs_norm, batch.obs),
+                               next_obs=normalize(state.obs_norm, batch.next_obs))
         do_policy = index % args.policy_frequency == 0  # from the scan index, so unbatched under vmap
         learner, metrics, policy_metrics = update(args, tx, state.learner, batch, k_update, do_policy)
-        bad = {name: ~jnp.isfinite(v) for name, v in {**metrics, **policy_metrics}.items()}
-        bad.update({f"params/{name}": ~_all_finite(p) for name, p in learner.params.items()})
-        learning = state.step >= state.random_until  # the buffer holds >= learning_starts transitions
-        any_bad = jnp.any(jnp.stack(list(bad.values()))) & learning
-        keep = any_bad | ~learning
-        learner = jax.tree.map(lambda new, old: jnp.where(keep, old, new), learner, state.learner)
-        first = any_bad & (state.error_step < 0)
-        state = state._replace(
-            learner=learner, key=key,
-            error_step=jnp.where(first, state.step * n, state.error_step),
-            error={name: jnp.where(first, bad[name], v) for name, v in state.error.items()})
-        return state, (metrics, policy_metrics, ~keep, do_policy & ~keep, any_bad)
+        state, accepted, nonfinite = nonfinite_guard(args, state._replace(key=key), learner,
+                                                     {**metrics, **policy_metrics}, state.step >= state.warmup_until)
+        return state, (metrics, policy_metrics, accepted, do_policy & accepted, nonfinite)
 
-    def chunk(state: TrainState):
+    def chunk(state: RunnerState):
+        """steps_per_chunk iterations of collect + updates_per_step updates -> (state, the chunk's metrics)."""
         def iteration(state, i):
-            key, sub = jax.random.split(state.key)
-            state, env_metrics = collect(state._replace(key=key), sub)
-            u = args.updates_per_step
-            state, out = jax.lax.scan(guarded_update, state, i * u + jnp.arange(u))
-            return state, (env_metrics, out)
+            key, k_collect = jax.random.split(state.key)
+            state, episodes = collect(state._replace(key=key), k_collect)
+            indices = i * args.updates_per_step + jnp.arange(args.updates_per_step)
+            state, updates = jax.lax.scan(learn, state, indices)
+            return state, (episodes, updates)
 
-        state, (env_m, (m, pm, ok, ok_policy, bad)) = jax.lax.scan(iteration, state,
-                                                                   jnp.arange(args.steps_per_chunk))
-        episodes = jnp.sum(env_m.pop("episodes"))
-        metrics = {
-            "charts/episodic_return": jnp.sum(env_m.pop("return_sum")) / jnp.where(episodes > 0, episodes, jnp.nan),
-            "charts/episodic_length": jnp.sum(env_m.pop("length_sum")) / jnp.where(episodes > 0, episodes, jnp.nan),
-            "charts/episodes": episodes.astype(jnp.float32),
-            "charts/nonfinite_transitions": state.nonfinite_transitions.astype(jnp.float32),
-            "charts/nonfinite_env_steps": state.nonfinite_env_steps.astype(jnp.float32),
-            "charts/rejected_updates": jnp.sum(bad).astype(jnp.float32),
-            **{k: jnp.mean(v) for k, v in env_m.items()},
-            **{k: _masked_mean(v, ok) for k, v in m.items()},
-            **{k: _masked_mean(v, ok_policy) for k, v in pm.items()},
-        }
-        return state, metrics
+        state, (episodes, (metrics, policy_metrics, accepted, policy_accepted, nonfinite)) = jax.lax.scan(
+            iteration, state, jnp.arange(args.steps_per_chunk))
+        return state, {**chunk_metrics(state, episodes, nonfinite),
+                       **{k: _masked_mean(v, accepted) for k, v in metrics.items()},
+                       **{k: _masked_mean(v, policy_accepted) for k, v in policy_metrics.items()}}
 
-    def evaluate(state: TrainState, key: jax.Array) -> dict:
-        """num_eval_envs episodes of at most eval_steps steps; only each env's first episode counts.
-        Steps until all of them have ended (or eval_steps)."""
-        m = args.num_eval_envs
-        k_reset, k_noise = jax.random.split(key)
+    def evaluate(state: RunnerState, key: jax.Array) -> dict:
+        """num_eval_envs episodes with a = tanh(mu) (--no-eval-deterministic: sampled); see evaluate_episodes."""
         actor, obs_norm = state.learner.params["actor"], state.obs_norm
 
-        def body(carry, k):
-            env_leaves, ret, length, success, finished = carry
-            env_state = with_shared(env_leaves)
-            noise = jnp.zeros((m, action_size)) if args.eval_deterministic else jax.random.normal(k, (m, action_size))
-            action = sample_action(actor, normalize(obs_norm, env_state.obs), noise, log_std_bounds)[0]
-            env_state = jax.vmap(eval_env.step)(env_state, action)
-            live = ~finished
-            done = (env_state.terminated + env_state.truncated) > 0
-            ret = ret + jnp.where(live, env_state.reward, 0.0)
-            success = jnp.where(live & done, env_state.info["success"] > 0, success)
-            return (split_shared(env_state)[0], ret, length + live, success, finished | done), None
+        def policy(obs, key):
+            shape = obs.shape[:-1] + (action_size,)
+            noise = jnp.zeros(shape) if args.eval_deterministic else jax.random.normal(key, shape)
+            return sample_action(actor, normalize(obs_norm, obs), noise, log_std_bounds)[0]
+        return evaluate_episodes(args, eval_env, policy, key)
 
-        env_state = jax.vmap(eval_env.reset)(jax.random.split(k_reset, m))
-        # Under a vmap over seeds the loop's predicate differs per seed, so jax.lax.while_loop batches its whole
-        # carry; the buffers that MJX's Warp Data shares among envs must not gain a seed axis (vmap_mapped), so
-        # they stay out of the carry: scratch space and constants, which every step rewrites or only reads.
-        env_leaves, with_shared = split_shared(env_state)
-        zeros = jnp.zeros(m)
-        carry = (env_leaves, zeros, zeros, jnp.zeros(m, bool), jnp.zeros(m, bool))
-        keys = jax.random.split(k_noise, eval_steps)
-        # Stop once every env's first episode has ended: MJX steps are latency-bound at a few envs, and early
-        # in training episodes last tens of steps, not eval_steps.
-        _, (_, ret, length, success, finished) = jax.lax.while_loop(
-            lambda c: (c[0] < eval_steps) & ~jnp.all(c[1][-1]),
-            lambda c: (c[0] + 1, body(c[1], keys[c[0]])[0]), (jnp.zeros((), jnp.int32), carry))
-        success = jnp.where(finished, success, ret >= SUCCESS_RETURN)  # rewards are >= 0 on g1-window-v0
-        return dict(zip(EVAL_KEYS, (jnp.mean(ret), jnp.mean(length), jnp.mean(success.astype(jnp.float32)))))
-
-    def warmup(state: TrainState) -> TrainState:
+    def warmup(state: RunnerState) -> RunnerState:
         return jax.lax.scan(lambda s, _: (chunk(s)[0], None), state, None, length=warmup_chunks)[0]
 
     def train(key: jax.Array):
@@ -645,9 +501,266 @@ def make_train(args: Args, env, eval_env=None) -> TrainFns:
     return TrainFns(init, warmup, chunk, evaluate, train, num_chunks, warmup_chunks, warmup_steps)
 
 
+# ====================== infrastructure: a learner may skip everything below this line ======================
+#
+# How the four scripts (flowrl.py, snqf.py, sac.py, ppo.py) run; everything below is the same code in each of
+# them, bar the arguments' checks (tests/test_layout.py):
+#   * One iteration is one batched env step of num_envs envs, its buffer write and updates_per_step updates
+#     (ppo.py: a rollout of num_steps steps, GAE and update_epochs x num_minibatches updates). `chunk` is one
+#     jitted lax.scan over steps_per_chunk iterations (ppo.py: iterations_per_chunk); `train` composes init,
+#     chunks and evaluate in pure JAX (jax.vmap(train) trains seeds in parallel; so does --num-seeds).
+#   * The off-policy scripts' warm-up lives inside `chunk`: the first learning_starts env steps act uniformly at
+#     random and their updates are discarded, so a single compiled program steps the training envs (MJX
+#     compiles slowly). The delayed-update schedule is read off the scan indices, not the state, so lax.cond
+#     stays a real branch under vmap; hence steps_per_chunk * updates_per_step must be a multiple of
+#     policy_frequency.
+#   * --num-devices: several seeds are split over local devices with jax.shard_map (each device runs its
+#     seeds' whole chunk, no communication); one seed's training envs are split with sharding
+#     annotations and XLA partitions the env step (`batched`). Results equal the one-device run's.
+#   * Non-finite guards: transitions with a non-finite obs/action/reward/next_obs are not written to a replay
+#     buffer (they go to a scratch row) and are counted; RSNorm skips a batch holding a non-finite observation;
+#     an update that yields a non-finite loss or parameter is undone (`nonfinite_guard`: the last good
+#     parameters and optimiser state are kept), its step and quantity recorded, and the Python loop stops (exit
+#     code 1) without checkpointing, so the last checkpoint holds good parameters.
+
+EVAL_KEYS = ("eval/episodic_return", "eval/episodic_length", "eval/success_rate")
+
+
+# ---------------------------------------------------------------------------------------------------
+# Arguments: this script's checks, then those every script shares. They raise ValueError naming the flag.
+# ---------------------------------------------------------------------------------------------------
+
+# Fields a resumed run may change; every other field must match the checkpoint's.
+RESUMABLE_CHANGES = ("num_devices", "total_timesteps", "eval_every", "checkpoint_every",
+                     "time_limit", "save_buffer", "resume", "tensorboard", "track", "wandb_project_name")
+# A configuration that runs in minutes on a 2-core CPU (docs/BENCHMARKS.md 7); printed at start on a CPU.
+CPU_DEMO = ("--num-envs 16 --updates-per-step 2 --batch-size 256 --steps-per-chunk 50 --hidden 64 --total-timesteps 30000 "
+            "--eval-every 10000")
+
+
+def validate_args(args: Args) -> None:
+    """Raise ValueError naming the offending flag, before any env is built or anything compiled."""
+    validate_shared_args(args, ("updates_per_step", "batch_size", "steps_per_chunk", "buffer_size", "recent_window",
+                                "policy_frequency"))
+    _need(args.learning_starts >= 0, f"--learning-starts must be >= 0, got {args.learning_starts!r}")
+    _need(0.0 < args.target_update_rate <= 1.0,
+          f"--target-update-rate must lie in (0, 1], got {args.target_update_rate!r}")
+    _need(isinstance(args.recent_fraction, (int, float)) and 0.0 <= args.recent_fraction <= 1.0,
+          f"--recent-fraction must lie in [0, 1], got {args.recent_fraction!r}")
+    _need(args.batch_size <= args.buffer_size,
+          f"--batch-size ({args.batch_size}) exceeds --buffer-size ({args.buffer_size}): lower --batch-size "
+          "or raise --buffer-size")
+    _need(args.num_envs <= args.buffer_size,
+          f"--num-envs ({args.num_envs}) exceeds --buffer-size ({args.buffer_size}): one batched step must fit")
+    _need(args.learning_starts >= args.batch_size,
+          f"--learning-starts ({args.learning_starts}) is smaller than --batch-size ({args.batch_size}): the first "
+          "update would sample a batch from fewer transitions; raise --learning-starts or lower --batch-size")
+    _need(args.total_timesteps >= args.learning_starts,
+          f"--total-timesteps ({args.total_timesteps}) is smaller than --learning-starts ({args.learning_starts}): "
+          "raise --total-timesteps or lower --learning-starts")
+    _need((args.steps_per_chunk * args.updates_per_step) % args.policy_frequency == 0,
+          f"--steps-per-chunk * --updates-per-step ({args.steps_per_chunk} * {args.updates_per_step}) must be a "
+          f"multiple of --policy-frequency ({args.policy_frequency}): change --steps-per-chunk")
+    # SAC's own hyperparameters
+    _need(math.isfinite(args.log_std_min) and math.isfinite(args.log_std_max) and args.log_std_min < args.log_std_max,
+          f"--log-std-min ({args.log_std_min}) and --log-std-max ({args.log_std_max}) need finite min < max")
+    _need(math.isfinite(args.init_alpha) and args.init_alpha > 0,
+          f"--init-alpha must be a positive finite number, got {args.init_alpha!r}")
+    _need(args.target_entropy is None or math.isfinite(args.target_entropy),
+          f"--target-entropy must be a finite number (or None for -action_dim), got {args.target_entropy!r}")
+
+
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def _need(ok, message: str) -> None:
+    if not ok:
+        raise ValueError(message)
+
+
+def validate_shared_args(args: Args, positive: tuple = ()) -> None:
+    """The checks of the fields every script has, and that the fields `positive` are positive integers."""
+    positive = ("num_seeds", "total_timesteps", "num_envs") + tuple(positive) + (
+        "hidden", "expansion", "critic_blocks", "actor_blocks", "num_eval_envs", "eval_every", "checkpoint_every")
+    for name in positive:
+        value = getattr(args, name)
+        _need(isinstance(value, int) and value > 0, f"{_flag(name)} must be a positive integer, got {value!r}")
+    _need(args.impl in ("auto", "jax", "warp"), f"--impl must be 'auto', 'jax' or 'warp', got {args.impl!r}")
+    _need(args.impl != "warp" or importlib.util.find_spec("warp") is not None,
+          "--impl warp needs MuJoCo Warp, which is not installed: pip install -e '.[warp]' (or pass --impl jax)")
+    _need(isinstance(args.num_devices, int) and 0 <= args.num_devices <= jax.local_device_count(),
+          f"--num-devices must lie in [0, {jax.local_device_count()}] (the local devices; 0: all), "
+          f"got {args.num_devices!r}")
+    if args.num_seeds > 1:
+        _need(args.num_seeds % num_devices(args) == 0,
+              f"--num-seeds ({args.num_seeds}) must be a multiple of the number of devices ({num_devices(args)}): "
+              "every device trains the same number of seeds")
+    else:
+        _need(args.num_envs % num_devices(args) == 0,
+              f"--num-envs ({args.num_envs}) must be a multiple of the number of devices ({num_devices(args)}): "
+              "with one seed, every device steps the same number of its envs")
+    _need(args.eval_max_steps >= 0, f"--eval-max-steps must be >= 0, got {args.eval_max_steps!r}")
+    _need(isinstance(args.time_limit, (int, float)) and math.isfinite(args.time_limit) and args.time_limit >= 0,
+          f"--time-limit must be a finite number of seconds >= 0 (0: no limit), got {args.time_limit!r}")
+    if args.track:  # here, before any env is built or anything compiled; run() imports it again to log
+        try:
+            import wandb  # noqa: F401
+        except ImportError:
+            raise ValueError("--track needs Weights & Biases, which is not installed: pip install wandb "
+                             "(or leave out --track)") from None
+    _need(math.isfinite(args.learning_rate) and args.learning_rate > 0,
+          f"--learning-rate must be a positive finite number, got {args.learning_rate!r}")
+    _need(0.0 <= args.gamma <= 1.0, f"--gamma must lie in [0, 1], got {args.gamma!r}")
+    _need(args.network in NETWORKS, f"--network must be one of {sorted(NETWORKS)}, got {args.network!r}")
+    _need(args.obs_clip > 0, f"--obs-clip must be positive, got {args.obs_clip!r}")
+
+
+# ---------------------------------------------------------------------------------------------------
+# The non-finite guard, and the names of what it checks.
+# ---------------------------------------------------------------------------------------------------
+
+def _all_finite(tree) -> jax.Array:
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)]))
+
+
+def _masked_mean(values: jax.Array, mask: jax.Array) -> jax.Array:
+    """Mean of values where mask; NaN (a blank CSV cell) where there is none."""
+    count = jnp.sum(mask)
+    return jnp.sum(jnp.where(mask, values, 0.0)) / jnp.where(count > 0, count, jnp.nan)
+
+
+def guard_names(update_fn: Callable, init_learner: Callable, *inputs) -> list:
+    """What nonfinite_guard checks, read off one abstract update_fn(learner, *inputs) -> (learner, metrics, ...):
+    every metric's name, then params/<name> of every network."""
+    learner = jax.eval_shape(init_learner, jax.random.PRNGKey(0))
+    metrics = jax.eval_shape(update_fn, learner, *inputs)[1:]
+    return sorted({name for m in metrics for name in m}) + [f"params/{name}" for name in sorted(learner.params)]
+
+
+def guard_init(names: list) -> dict:
+    """The guard's fields of a fresh RunnerState: nothing non-finite yet."""
+    zero = jnp.zeros((), jnp.int32)
+    return dict(nonfinite_env_steps=zero, error_step=zero - 1, error={name: jnp.zeros((), bool) for name in names})
+
+
+def nonfinite_guard(args: Args, state, learner, metrics: dict, learning=True):
+    """`state` with `learner`, an update's result, in place of state.learner, unless that update is discarded:
+    where not `learning` (the warm-up), or where one of `metrics` or of the learner's parameters is non-finite;
+    the first such update's global step and quantities are recorded (error_step, error).
+
+    Returns (state, accepted, nonfinite): whether the update was kept, and whether it was rejected as non-finite."""
+    bad = {name: ~jnp.isfinite(v) for name, v in metrics.items()}
+    bad.update({f"params/{name}": ~_all_finite(p) for name, p in learner.params.items()})
+    nonfinite = jnp.any(jnp.stack(list(bad.values()))) & learning
+    accepted = ~nonfinite & learning
+    learner = jax.tree.map(lambda new, old: jnp.where(accepted, new, old), learner, state.learner)
+    first = nonfinite & (state.error_step < 0)
+    state = state._replace(
+        learner=learner,
+        error_step=jnp.where(first, state.step * args.num_envs, state.error_step),
+        error={name: jnp.where(first, bad[name], v) for name, v in state.error.items()})
+    return state, accepted, nonfinite
+
+
+def rsnorm_update_finite(norm: simba.RSNormState, x: jax.Array) -> simba.RSNormState:
+    """simba.rsnorm_update with the batch x, skipped if x holds a non-finite value."""
+    ok = jnp.all(jnp.isfinite(x))
+    return jax.tree.map(lambda new, old: jnp.where(ok, new, old), simba.rsnorm_update(norm, x), norm)
+
+
+def count_nonfinite(state, env_state, dropped=None):
+    """`state` with the env steps that the env flagged info['nonfinite'] counted, and the transitions a replay
+    buffer rejected (`dropped`, the off-policy scripts)."""
+    state = state._replace(
+        nonfinite_env_steps=state.nonfinite_env_steps + jnp.sum(env_state.info["nonfinite"] > 0).astype(jnp.int32))
+    return state if dropped is None else state._replace(nonfinite_transitions=state.nonfinite_transitions + dropped)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Seeds one at a time, episode statistics, and evaluation with Warp's shared buffers.
+# ---------------------------------------------------------------------------------------------------
+
+def seed_by_seed(init_fn: Callable) -> Callable:
+    """init_fn(key), but vmapped over seeds it builds one seed after another (lax.map) instead of batching them:
+    jax 0.10's CPU backend can deadlock on machines with few cores when one jitted program runs several batched
+    QRs, which the orthogonal initialiser uses (see simba.init_ensemble); `batched` initialises seeds one at a
+    time too."""
+    init_fn = jax.custom_batching.custom_vmap(init_fn)
+
+    @init_fn.def_vmap
+    def _(axis_size, in_batched, keys):
+        out = jax.lax.map(init_fn, keys)
+        return out, jax.tree.map(lambda _: True, out)
+    return init_fn
+
+
+def episode_stats(env_state) -> dict:
+    """Sums over the training envs of one batched env step: returns and lengths of the episodes that ended,
+    their number, and the mean of every reward term."""
+    info = env_state.info
+    done = (env_state.terminated + env_state.truncated) > 0
+    return {
+        "return_sum": jnp.sum(jnp.where(done, info["episode_return"], 0.0)),
+        "length_sum": jnp.sum(jnp.where(done, info["episode_length"], 0.0)),
+        "episodes": jnp.sum(done),
+        **{f"reward_terms/{k}": jnp.mean(v) for k, v in info["terms"].items()},
+    }
+
+
+def chunk_metrics(state, stats: dict, nonfinite: jax.Array) -> dict:
+    """charts/* and reward_terms/* of a chunk from its stacked episode_stats, the state's non-finite counters and
+    the guard's per-update `nonfinite` flags."""
+    stats = dict(stats)
+    episodes = jnp.sum(stats.pop("episodes"))
+    per_episode = jnp.where(episodes > 0, episodes, jnp.nan)
+    counters = [name for name in ("nonfinite_transitions", "nonfinite_env_steps") if name in state._fields]
+    return {
+        "charts/episodic_return": jnp.sum(stats.pop("return_sum")) / per_episode,
+        "charts/episodic_length": jnp.sum(stats.pop("length_sum")) / per_episode,
+        "charts/episodes": episodes.astype(jnp.float32),
+        **{f"charts/{name}": getattr(state, name).astype(jnp.float32) for name in counters},
+        "charts/rejected_updates": jnp.sum(nonfinite).astype(jnp.float32),
+        **{k: jnp.mean(v) for k, v in stats.items()},
+    }
+
+
+def evaluate_episodes(args: Args, eval_env, policy: Callable, key: jax.Array) -> dict:
+    """num_eval_envs episodes of at most eval_max_steps steps (0: the env's episode length) with
+    policy(obs, key) -> action; only each env's first episode counts. Steps until all of them have ended."""
+    num_eval, eval_steps = args.num_eval_envs, args.eval_max_steps or eval_env.episode_length
+    k_reset, k_noise = jax.random.split(key)
+
+    def body(carry, k):
+        env_leaves, ret, length, success, finished = carry
+        env_state = with_shared(env_leaves)
+        env_state = jax.vmap(eval_env.step)(env_state, policy(env_state.obs, k))
+        live = ~finished
+        done = (env_state.terminated + env_state.truncated) > 0
+        ret = ret + jnp.where(live, env_state.reward, 0.0)
+        success = jnp.where(live & done, env_state.info["success"] > 0, success)
+        return (split_shared(env_state)[0], ret, length + live, success, finished | done), None
+
+    env_state = jax.vmap(eval_env.reset)(jax.random.split(k_reset, num_eval))
+    # Under a vmap over seeds the loop's predicate differs per seed, so jax.lax.while_loop batches its whole
+    # carry; the buffers that MJX's Warp Data shares among envs must not gain a seed axis (vmap_mapped), so
+    # they stay out of the carry: scratch space and constants, which every step rewrites or only reads.
+    env_leaves, with_shared = split_shared(env_state)
+    zeros = jnp.zeros(num_eval)
+    carry = (env_leaves, zeros, zeros, jnp.zeros(num_eval, bool), jnp.zeros(num_eval, bool))
+    keys = jax.random.split(k_noise, eval_steps)
+    # Stop once every env's first episode has ended: MJX steps are latency-bound at a few envs, and early
+    # in training episodes last tens of steps, not eval_steps.
+    _, (_, ret, length, success, finished) = jax.lax.while_loop(
+        lambda c: (c[0] < eval_steps) & ~jnp.all(c[1][-1]),
+        lambda c: (c[0] + 1, body(c[1], keys[c[0]])[0]), (jnp.zeros((), jnp.int32), carry))
+    success = jnp.where(finished, success, ret >= SUCCESS_RETURN)  # rewards are >= 0 on g1-window-v0
+    return dict(zip(EVAL_KEYS, (jnp.mean(ret), jnp.mean(length), jnp.mean(success.astype(jnp.float32)))))
+
+
 # ---------------------------------------------------------------------------------------------------
 # Checkpoints: one .npz per seed, numpy arrays and a JSON header (no pickle: loading one runs no code), written
-# atomically and checked against the TrainState template (names, shapes, dtypes, finite values) before anything
+# atomically and checked against the RunnerState template (names, shapes, dtypes, finite values) before anything
 # is compiled. Identical in flowrl.py, snqf.py, sac.py and ppo.py (tests/test_checkpoint.py).
 # ---------------------------------------------------------------------------------------------------
 
@@ -689,7 +802,7 @@ def _write_npz(path: str, arrays: dict) -> None:
         os.fsync(f.fileno())
 
 
-def save_checkpoint(path: str, args: Args, state: TrainState, seed_index: int, run_names: list, global_step: int,
+def save_checkpoint(path: str, args: Args, state: RunnerState, seed_index: int, run_names: list, global_step: int,
                     replace: bool = True) -> str:
     """Write seed `seed_index` of `state` (a leading seed axis on every leaf) to `path`: an .npz of its arrays,
     named by key path, and a JSON header: format, script, args, seed_index, run_names, global_step and every
@@ -714,7 +827,7 @@ def save_checkpoint(path: str, args: Args, state: TrainState, seed_index: int, r
     return tmp
 
 
-def save_checkpoints(paths: list, args: Args, state: TrainState, run_names: list, global_step: int) -> None:
+def save_checkpoints(paths: list, args: Args, state: RunnerState, run_names: list, global_step: int) -> None:
     """Every seed's checkpoint (paths[i] for seed i): all written and fsynced first, then all renamed, so that a
     run killed while writing them leaves the previous set whole (a kill between two renames, microseconds apart,
     would leave seeds at two steps, which check_checkpoints refuses naming both)."""
@@ -855,7 +968,7 @@ def check_checkpoints(path: str, args: Args | None = None) -> list:
     return found
 
 
-def load_checkpoints(path: str, template: TrainState, args: Args | None = None):
+def load_checkpoints(path: str, template: RunnerState, args: Args | None = None):
     """Load `path` and its sibling seeds' checkpoints (check_checkpoints) and stack them on the template's
     structure (jax.eval_shape of the vmapped init: a leading seed axis). Every array must have the template's name,
     shape and dtype and finite values (_finite); the replay buffer may be absent (zeros then). Headers are all
@@ -1035,15 +1148,16 @@ def place_seeds(tree, mesh):
 @functools.cache
 def batched(fns: TrainFns, mesh=None):
     """init, chunk and evaluate over a leading seed axis, jitted (cached per make_train result). The Python
-    loop warms up through `chunk` (its first iterations act randomly): one compiled program steps the envs.
+    loop of an off-policy script warms up through `chunk` (its first iterations act randomly): one compiled
+    program steps the envs.
 
     With a "seeds" mesh, jax.shard_map gives every device the whole chunk (envs, buffer, updates) of its own
     seeds, with no communication. With an "envs" mesh (one seed), the training envs are split over the devices
     and the rest replicated; XLA partitions the env step (impl "jax" only). Results match one device."""
-    donate = () if jax.default_backend() == "cpu" else (0,)  # donation halves the buffer's memory on GPU
+    donate = () if jax.default_backend() == "cpu" else (0,)  # donation saves a copy of the state on GPU
     init_one = jax.jit(fns.init)
 
-    def init(keys):  # seed by seed, not vmapped: see simba.init_ensemble
+    def init(keys):  # seed by seed, not vmapped: see seed_by_seed
         return place_seeds(jax.tree.map(lambda *x: jnp.stack(x), *[init_one(k) for k in keys]), mesh)
 
     def split(f):
@@ -1103,8 +1217,8 @@ def run(args: Args, env, eval_env=None, fns: TrainFns | None = None, started: fl
         state = place_seeds(state, mesh)
         run_names, global_step = saved["run_names"], saved["global_step"]
         print(f"resumed {', '.join(run_names)} at global step {global_step:,}")
-        if not has_buffer:  # refill it with random actions first; these steps count
-            state = state._replace(random_until=state.step + fns.warmup_steps)
+        if not has_buffer and "warmup_until" in state._fields:  # refill the buffer in a warm-up; these steps count
+            state = state._replace(warmup_until=state.step + fns.warmup_steps)
     else:
         stamp = int(time.time())
         run_names = [f"{args.exp_name}__{s}__{stamp}" for s in seeds]
@@ -1117,8 +1231,8 @@ def run(args: Args, env, eval_env=None, fns: TrainFns | None = None, started: fl
     params = jax.tree.map(lambda x: x[0], state.learner.params)
     print("parameters: " + ", ".join(f"{name} {simba.num_params(p):,}" for name, p in params.items())
           + f" (total {simba.num_params(params):,})")
-    if int(state.random_until[0]) > int(state.step[0]):
-        print(f"warm-up: uniform-random actions until global step {int(state.random_until[0]) * args.num_envs:,}")
+    if "warmup_until" in state._fields and int(state.warmup_until[0]) > int(state.step[0]):
+        print(f"warm-up: uniform-random actions until global step {int(state.warmup_until[0]) * args.num_envs:,}")
     if global_step >= args.total_timesteps:
         print(f"nothing to do: the checkpoint is at {global_step:,} >= --total-timesteps {args.total_timesteps:,}")
         return 0

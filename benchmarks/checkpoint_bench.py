@@ -4,7 +4,7 @@
     python benchmarks/checkpoint_bench.py time toy --before a121c23   # measured: tests/test_flowrl.py's toy config
     python benchmarks/checkpoint_bench.py time 100000 --before a121c23  # the G1 env (impl jax), defaults, that buffer
 
-`sizes` sums the array bytes of each script's TrainState template (jax.eval_shape of make_train(Args(),
+`sizes` sums the array bytes of each script's RunnerState template (jax.eval_shape of make_train(Args(),
 env).init, G1 env impl "jax", nothing compiled), by field, and of the policy file's arrays (actor and normaliser).
 `time` fills the template of one seed with random float32 (zeros elsewhere), then saves it `--reps` times with
 this checkout's save_checkpoint (.npz) and, with `--before REV`, with save_checkpoint of flowrl.py at git revision

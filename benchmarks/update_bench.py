@@ -37,8 +37,8 @@ def bench(name: str, batch_size: int, scan: int, repeats: int, rows: int = 65536
     params = mod.init_params(k_params, args, OBS, ACT)
     learner = mod.Learner(params, {n: params[n] for n in mod.TARGET_NETWORKS}, {n: tx.init(p) for n, p in params.items()})
     ks = jax.random.split(k_data, 4)
-    table = (jax.random.normal(ks[0], (rows, OBS)), jnp.tanh(jax.random.normal(ks[1], (rows, ACT))),
-             jax.random.uniform(ks[2], (rows,)), jax.random.normal(ks[3], (rows, OBS)), jnp.zeros(rows))
+    table = mod.Batch(jax.random.normal(ks[0], (rows, OBS)), jnp.tanh(jax.random.normal(ks[1], (rows, ACT))),
+                      jax.random.uniform(ks[2], (rows,)), jax.random.normal(ks[3], (rows, OBS)), jnp.zeros(rows))
 
     def one_update(learner, key, i, do_policy):
         k_batch, k_update = jax.random.split(jax.random.fold_in(key, i))

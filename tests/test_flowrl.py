@@ -84,12 +84,16 @@ def actor_loss_np(params, batch, lam):
     return np.mean(-q_pi) + np.mean(w * cfm), cfm, w
 
 
+def as_batch(b) -> flowrl.Batch:
+    return flowrl.Batch(b["obs"], b["action"], b["reward"], b["next_obs"], b["terminated"])
+
+
 def actor_loss_jax(params, batch, lam, actor=None, critic=None, qbeta=None):
+    args = flowrl.Args(lam=lam, weight_min=1e-3, weight_max=1.0, flow_steps=1, cfm_target="pretanh", action_eps=1e-6)
     return flowrl.actor_loss(
         params["actor"] if actor is None else actor, params["critic"] if critic is None else critic,
-        params["qbeta"] if qbeta is None else qbeta, batch["obs"], batch["action"],
-        flowrl.cfm_endpoint(batch["action"], "pretanh", 1e-6), batch["a0_pi"], batch["a0_cfm"], batch["t"],
-        lam, 1e-3, 1.0, 1)
+        params["qbeta"] if qbeta is None else qbeta, as_batch(batch), batch["a0_pi"], batch["a0_cfm"], batch["t"],
+        args)
 
 
 # ------------------------------------------------------------------------------------ CFM and the flow sampler
@@ -97,9 +101,9 @@ def actor_loss_jax(params, batch, lam, actor=None, critic=None, qbeta=None):
 def test_cfm_interpolation_and_target():
     a, a0 = np.array([[0.5, -2.0]], np.float32), np.array([[-1.0, 1.0]], np.float32)
     for t in (0.0, 0.25, 1.0):
-        a_t, u = flowrl.cfm_interpolation(a, a0, np.array([t], np.float32))
+        a_t, target_velocity = flowrl.cfm_interpolation(a, a0, np.array([t], np.float32))
         np.testing.assert_allclose(a_t, t * a + (1 - t) * a0, rtol=1e-6)
-        np.testing.assert_allclose(u, a - a0)
+        np.testing.assert_allclose(target_velocity, a - a0)
     # The flow endpoint of a stored squashed action: arctanh, finite at the bounds; "squashed" keeps it.
     action = np.array([[-1.0, -0.5, 0.0, 0.7, 1.0]], np.float32)
     end = np.asarray(flowrl.cfm_endpoint(action, "pretanh", 1e-6))
@@ -135,8 +139,8 @@ def test_flow_sampler_midpoint_calls_and_range(nets):
 
 def test_critic_loss_matches_numpy(nets):
     params, target, b = nets
-    loss, q_mean = flowrl.critic_loss(params["critic"], target["critic"], params["actor"], b["obs"], b["action"],
-                                      b["reward"], b["next_obs"], b["terminated"], b["a0_next"], 0.99, 1)
+    loss, q_mean = flowrl.critic_loss(params["critic"], target["critic"], params["actor"], as_batch(b), b["a0_next"],
+                                      flowrl.Args(gamma=0.99, flow_steps=1))
     next_q = q_np(target["critic"], b["next_obs"], flow_np(params["actor"], b["next_obs"], b["a0_next"])).min(0)
     y = b["reward"] + 0.99 * (1 - b["terminated"]) * next_q
     q = q_np(params["critic"], b["obs"], b["action"])
@@ -146,9 +150,8 @@ def test_critic_loss_matches_numpy(nets):
 
 def test_qbeta_loss_matches_numpy(nets):
     params, _, b = nets
-    loss = flowrl.qbeta_loss(params["qbeta"], params["value"], b["obs"], b["action"], b["reward"], b["next_obs"],
-                             b["terminated"], 0.9)
-    v_next = np.asarray(simba.apply(params["value"], b["next_obs"]))[:, 0]
+    loss = flowrl.qbeta_loss(params["qbeta"], params["vbeta"], as_batch(b), flowrl.Args(gamma=0.9))
+    v_next = np.asarray(simba.apply(params["vbeta"], b["next_obs"]))[:, 0]
     y = b["reward"] + 0.9 * (1 - b["terminated"]) * v_next
     q = q_np(params["qbeta"], b["obs"], b["action"])
     np.testing.assert_allclose(loss, ((q - y) ** 2).mean(1).sum(), rtol=1e-5)
@@ -157,18 +160,18 @@ def test_qbeta_loss_matches_numpy(nets):
 def test_value_loss_matches_numpy(nets):
     params, target, b = nets
     for tau in (0.9, 0.5, 0.1):
-        loss = flowrl.value_loss(params["value"], target["qbeta"], b["obs"], b["action"], tau)
-        v = np.asarray(simba.apply(params["value"], b["obs"]))[:, 0]
-        u = q_np(target["qbeta"], b["obs"], b["action"]).min(0) - v
-        np.testing.assert_allclose(loss, np.mean(np.abs(tau - (u < 0)) * u ** 2), rtol=1e-5)
+        loss = flowrl.value_loss(params["vbeta"], target["qbeta"], as_batch(b), flowrl.Args(expectile=tau))
+        v = np.asarray(simba.apply(params["vbeta"], b["obs"]))[:, 0]
+        residual = q_np(target["qbeta"], b["obs"], b["action"]).min(0) - v
+        np.testing.assert_allclose(loss, np.mean(np.abs(tau - (residual < 0)) * residual ** 2), rtol=1e-5)
 
 
 def test_expectile_loss_asymmetry():
-    u = np.array([2.0, -2.0, 0.5, -0.5, 0.0], np.float32)
-    loss = np.asarray(flowrl.expectile_loss(u, 0.9))
+    residual = np.array([2.0, -2.0, 0.5, -0.5, 0.0], np.float32)
+    loss = np.asarray(flowrl.expectile_loss(residual, 0.9))
     np.testing.assert_allclose(loss, [0.9 * 4, 0.1 * 4, 0.9 * 0.25, 0.1 * 0.25, 0.0], rtol=1e-6)
     np.testing.assert_allclose(loss[0] / loss[1], 9.0, rtol=1e-5)  # positive residuals weigh 9x at tau 0.9
-    np.testing.assert_allclose(flowrl.expectile_loss(u, 0.5), 0.5 * u ** 2)  # tau 0.5: half the MSE
+    np.testing.assert_allclose(flowrl.expectile_loss(residual, 0.5), 0.5 * residual ** 2)  # tau 0.5: half the MSE
 
 
 def test_policy_weights_formula():

@@ -39,16 +39,25 @@ def setup():
     return params, batch
 
 
+def as_batch(mod, b):
+    """The actor losses read obs and action; the rest of the Batch is filler."""
+    zeros = np.zeros(len(b["obs"]), np.float32)
+    return mod.Batch(b["obs"], b["action"], zeros, b["obs"], zeros)
+
+
 def flowrl_loss(p, b, actor=None, critic=None, qbeta=None, lam=LAM):
+    args = flowrl.Args(lam=lam, weight_min=1e-3, weight_max=1.0, flow_steps=1, cfm_target="pretanh", action_eps=1e-6)
+    np.testing.assert_array_equal(flowrl.cfm_endpoint(b["action"], args.cfm_target, args.action_eps), b["endpoint"])
     return flowrl.actor_loss(p["actor"] if actor is None else actor, p["critic"] if critic is None else critic,
-                             p["qbeta"] if qbeta is None else qbeta, b["obs"], b["action"], b["endpoint"],
-                             b["a0_pi"], b["a0_cfm"], b["t"], lam, 1e-3, 1.0, 1)
+                             p["qbeta"] if qbeta is None else qbeta, as_batch(flowrl, b), b["a0_pi"], b["a0_cfm"],
+                             b["t"], args)
 
 
 def snqf_loss(p, b, actor=None, critic=None, alpha=1.0, relative=True, lam=LAM):
+    args = snqf.Args(lam=lam, alpha=alpha, alpha_relative=relative, flow_steps=1, cfm_target="pretanh",
+                     action_eps=1e-6)
     return snqf.actor_loss(p["actor"] if actor is None else actor, p["critic"] if critic is None else critic,
-                           b["obs"], b["action"], b["endpoint"], b["a0_pi"], b["a0_cfm"], b["t"], lam, alpha,
-                           relative, 1)
+                           as_batch(snqf, b), b["a0_pi"], b["a0_cfm"], b["t"], args)
 
 
 def q_term(p, b, critic=None):
@@ -86,8 +95,9 @@ def shared_outputs(mod, p, b):
         "cfm_endpoint": (mod.cfm_endpoint(edge, "pretanh", 1e-6), mod.cfm_endpoint(edge, "squashed", 1e-6)),
         "cfm_interpolation": mod.cfm_interpolation(b["endpoint"], b["a0_cfm"], b["t"]),
         "cfm_per_sample": mod.cfm_per_sample(p["actor"], b["obs"], b["endpoint"], b["a0_cfm"], b["t"]),
-        "critic_loss": mod.critic_loss(p["critic"], target, p["actor"], b["obs"], b["action"], reward, next_obs, done,
-                                       b["a0_pi"], 0.9, 1),  # target twins that differ: min and max differ too
+        "critic_loss": mod.critic_loss(p["critic"], target, p["actor"], mod.Batch(b["obs"], b["action"], reward,
+                                       next_obs, done), b["a0_pi"], mod.Args(gamma=0.9, flow_steps=1)),
+        # (target twins that differ: min and max differ too)
         "weight_stats": mod.weight_stats(jnp.asarray(f32(rng.uniform(0, 2, B)))),
         "buffer_init": mod.buffer_init(3, OBS, ACT),
         "buffer_add": (buffer, dropped),
@@ -235,7 +245,7 @@ def test_five_networks_against_three():
     f_state = jax.eval_shape(flowrl.make_train(flowrl.Args(**kw), env).init, jax.random.PRNGKey(0))
     s_state = jax.eval_shape(snqf.make_train(snqf.Args(**kw), env).init, jax.random.PRNGKey(0))
     f, s = f_state.learner, s_state.learner
-    assert sorted(f.params) == ["actor", "critic", "qbeta", "value"] and sorted(f.target_params) == ["critic", "qbeta"]
+    assert sorted(f.params) == ["actor", "critic", "qbeta", "vbeta"] and sorted(f.target_params) == ["critic", "qbeta"]
     assert sorted(s.params) == ["actor", "critic"] and sorted(s.target_params) == ["critic"]
     # docs/ALGORITHMS.md's count: policy, Q, Q target, Q_beta*, V_beta* (five) against policy, Q, Q target (three).
     # (FlowRL also keeps a target of Q_beta*, as the reference code; twins are one stacked tree each.)
@@ -244,7 +254,7 @@ def test_five_networks_against_three():
     n = simba.num_params
     assert n(f.params["actor"]) == n(s.params["actor"]) and n(f.params["critic"]) == n(s.params["critic"])
     assert n(f.params["qbeta"]) == n(f.params["critic"])  # Q_beta* mirrors the critic
-    extra = n(f.params["qbeta"]) + n(f.params["value"])
+    extra = n(f.params["qbeta"]) + n(f.params["vbeta"])
     assert n(f.params) == n(s.params) + extra
     assert n(f.target_params) == n(s.target_params) + n(f.params["qbeta"])
     assert n(f.opt_state) > n(s.opt_state)  # one Adam state per trained network

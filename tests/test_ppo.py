@@ -195,9 +195,9 @@ def test_ppo_loss_at_the_rollout_policy():
     action = mean + 0.6 * rng.standard_normal((64, 3)).astype(np.float32)
     value = ppo.value_fn(params["critic"], obs)
     adv = rng.standard_normal(64).astype(np.float32) * 3 + 1
-    mb = ppo.Minibatch(obs, action, ppo.gaussian_log_prob(mean, params["log_std"], action), value, adv,
-                       adv + value + 0.1)
-    loss, m = ppo.ppo_loss(params, mb, args)
+    batch = ppo.Batch(obs, action, ppo.gaussian_log_prob(mean, params["log_std"], action), value, adv,
+                      adv + value + 0.1)
+    loss, m = ppo.ppo_loss(params, batch, args)
     assert abs(float(m["losses/approx_kl"])) < 1e-7 and float(m["losses/clipfrac"]) == 0.0
     assert abs(float(m["losses/policy_loss"])) < 1e-6
     want_v = 0.5 * np.mean((f64(adv) + 0.1) ** 2)

@@ -76,7 +76,7 @@ def compiled(name):
 
 @functools.cache
 def trained(name):
-    """All six probes trained at once, probe k in seed k -> (final TrainState with a leading probe axis, metrics)."""
+    """All six probes trained at once, probe k in seed k -> (final RunnerState with a leading probe axis, metrics)."""
     mod, args, env, fns, (init, chunk, _) = compiled(name)
     keys = jax.random.split(jax.random.PRNGKey(0), N_PROBES)
     state = init(keys)
@@ -123,7 +123,7 @@ def learned_values(name, mod, args, state, obs, action):
     out = {"Q": mod.q_values(p["critic"], nobs, action)}
     if name == "flowrl":
         out["Q_beta*"] = mod.q_values(p["qbeta"], nobs, action)
-        out["V_beta*"] = simba.apply(p["value"], nobs)[None, :, 0]
+        out["V_beta*"] = simba.apply(p["vbeta"], nobs)[None, :, 0]
     return out
 
 
@@ -198,7 +198,7 @@ def checkpoint_of(run_dir: Path) -> Path:
 
 
 def load_state(mod, fns, path):
-    """(the stacked TrainState of all seeds, whether the checkpoint held the buffer)."""
+    """(the stacked RunnerState of all seeds, whether the checkpoint held the buffer)."""
     template = jax.eval_shape(jax.vmap(fns.init), jax.vmap(jax.random.PRNGKey)(jnp.arange(N_PROBES)))
     state, _, has_buffer = mod.load_checkpoints(str(path), template)
     return state, has_buffer

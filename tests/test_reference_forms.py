@@ -79,8 +79,10 @@ def test_flowrl_weights_each_sample_the_official_pytorch_code_weights_the_batch_
     p, b = setup
     head = p["critic"]["head"]
     qbeta = {**p["critic"], "head": {**head, "w": 30.0 * head["w"]}}  # gaps of all sizes: weights across [1e-3, 1]
-    loss, aux = flowrl.actor_loss(p["actor"], p["critic"], qbeta, b["obs"], b["action"], b["endpoint"], b["a0"],
-                                  b["a0"], b["t"], 0.5, 1e-3, 1.0, 1)
+    args = flowrl.Args(lam=0.5, weight_min=1e-3, weight_max=1.0, flow_steps=1, cfm_target="pretanh", action_eps=1e-6)
+    zeros = np.zeros(B, np.float32)
+    loss, aux = flowrl.actor_loss(p["actor"], p["critic"], qbeta, flowrl.Batch(b["obs"], b["action"], zeros, b["obs"],
+                                  zeros), b["a0"], b["a0"], b["t"], args)
     w, cfm = np.asarray(aux["weights"]), np.asarray(aux["cfm"])
     assert w.std() > 0.05
     q_pi = np.asarray(flowrl.q_values(p["critic"], b["obs"], flowrl.flow_action(p["actor"], b["obs"], b["a0"], 1)))

@@ -166,7 +166,7 @@ TINY = dict(hidden=16, expansion=2, actor_blocks=1, critic_blocks=1)
 
 @pytest.fixture(scope="module")
 def tiny_checkpoint(env, tmp_path_factory):
-    """A flowrl.py checkpoint written by flowrl.save_checkpoint from a TrainState of a tiny config: the template
+    """A flowrl.py checkpoint written by flowrl.save_checkpoint from a RunnerState of a tiny config: the template
     from eval_shape of make_train(args, env).init (nothing compiled; render caches it for load_policy), zeros,
     real parameters and a non-trivial normaliser."""
     args = flowrl.Args(num_envs=2, buffer_size=8, batch_size=4, value_blocks=1, save_buffer=False, **TINY)

@@ -28,6 +28,7 @@ from toy_env import ToyBandit  # noqa: E402
 
 OBS, ACT, B = 5, 3, 7  # the small shapes every loss test shares
 BOUNDS = (-5.0, 2.0)
+BOUNDS_ARGS = sac.Args(log_std_min=BOUNDS[0], log_std_max=BOUNDS[1])  # what the actor loss reads of args
 SMALL = dict(hidden=16, expansion=2, critic_blocks=1, actor_blocks=1)
 
 
@@ -65,6 +66,10 @@ def np_sample(actor, obs, noise):
 def np_q(critic, obs, action):
     x = jnp.asarray(np.concatenate([f64(obs), f64(action)], -1), jnp.float32)
     return f64(simba.apply_ensemble(critic, x))[..., 0]  # (2, B)
+
+
+def as_batch(b) -> sac.Batch:
+    return sac.Batch(b["obs"], b["action"], b["reward"], b["next_obs"], b["terminated"])
 
 
 @pytest.fixture(scope="module")
@@ -149,9 +154,10 @@ def test_sample_action_bounds_and_deterministic_mode(nets):
 def test_critic_loss_matches_numpy(nets):
     args, params, target, b = nets
     alpha, gamma = 0.3, 0.9
-    fn = jax.jit(jax.value_and_grad(sac.critic_loss, argnums=(0, 1, 2, 3), has_aux=True), static_argnums=(10, 11))
-    (loss, mean_q), grads = fn(params["critic"], target, params["actor"], jnp.float32(alpha), b["obs"], b["action"],
-                               b["reward"], b["next_obs"], b["terminated"], b["noise"], gamma, BOUNDS)
+    loss_args = sac.Args(gamma=gamma, log_std_min=BOUNDS[0], log_std_max=BOUNDS[1])
+    fn = jax.jit(lambda *x: jax.value_and_grad(sac.critic_loss, argnums=(0, 1, 2, 3), has_aux=True)(*x, loss_args))
+    (loss, mean_q), grads = fn(params["critic"], target, params["actor"], jnp.float32(alpha), as_batch(b),
+                               b["noise"])
     next_a, next_lp = np_sample(params["actor"], b["next_obs"], b["noise"])
     soft_v = np.min(np_q(target, b["next_obs"], next_a), 0) - alpha * next_lp
     y = f64(b["reward"]) + gamma * (1 - f64(b["terminated"])) * soft_v
@@ -168,8 +174,9 @@ def test_critic_target_ignores_the_next_state_at_termination(nets):
     """With every transition terminated, y = r whatever the next state, actor or target critic."""
     args, params, target, b = nets
     ones = np.ones(B, np.float32)
-    loss, _ = sac.critic_loss(params["critic"], target, params["actor"], 0.3, b["obs"], b["action"], b["reward"],
-                              1e3 * b["next_obs"], ones, b["noise"], 0.99, BOUNDS)
+    batch = sac.Batch(b["obs"], b["action"], b["reward"], 1e3 * b["next_obs"], ones)
+    loss, _ = sac.critic_loss(params["critic"], target, params["actor"], 0.3, batch, b["noise"],
+                              sac.Args(gamma=0.99, log_std_min=BOUNDS[0], log_std_max=BOUNDS[1]))
     q = np_q(params["critic"], b["obs"], b["action"])
     np.testing.assert_allclose(float(loss), np.sum(np.mean((q - f64(b["reward"])) ** 2, -1)), rtol=1e-4)
 
@@ -177,8 +184,8 @@ def test_critic_target_ignores_the_next_state_at_termination(nets):
 def test_actor_loss_matches_numpy(nets):
     args, params, _, b = nets
     alpha = 0.3
-    fn = jax.jit(jax.value_and_grad(sac.actor_loss, has_aux=True), static_argnums=(5,))
-    (loss, log_pi), grads = fn(params["actor"], params["critic"], jnp.float32(alpha), b["obs"], b["noise"], BOUNDS)
+    fn = jax.jit(lambda *x: jax.value_and_grad(sac.actor_loss, has_aux=True)(*x, BOUNDS_ARGS))
+    (loss, log_pi), grads = fn(params["actor"], params["critic"], jnp.float32(alpha), as_batch(b), b["noise"])
     a, lp = np_sample(params["actor"], b["obs"], b["noise"])
     q_pi = np.min(np_q(params["critic"], b["obs"], a), 0)
     np.testing.assert_allclose(float(loss), np.mean(alpha * lp - q_pi), rtol=1e-4, atol=1e-5)
@@ -190,8 +197,9 @@ def test_actor_loss_matches_numpy(nets):
 def test_actor_gradient_is_the_reparameterised_one(nets):
     """d loss / d actor params by autodiff equals a central finite difference along a random direction."""
     args, params, _, b = nets
-    loss = jax.jit(lambda p: sac.actor_loss(p, params["critic"], 0.3, b["obs"], b["noise"], BOUNDS)[0])
-    grad = jax.jit(jax.grad(lambda p: sac.actor_loss(p, params["critic"], 0.3, b["obs"], b["noise"], BOUNDS)[0]))
+    loss = jax.jit(lambda p: sac.actor_loss(p, params["critic"], 0.3, as_batch(b), b["noise"], BOUNDS_ARGS)[0])
+    grad = jax.jit(jax.grad(lambda p: sac.actor_loss(p, params["critic"], 0.3, as_batch(b), b["noise"],
+                                                     BOUNDS_ARGS)[0]))
     direction = jax.tree.map(lambda x: jnp.asarray(np.random.default_rng(3).standard_normal(x.shape), x.dtype),
                              params["actor"])
     eps = 1e-3
@@ -220,7 +228,7 @@ def test_alpha_loss_matches_numpy_and_moves_alpha_the_right_way():
 @pytest.fixture(scope="module")
 def update_setup(nets):
     _, _, _, b = nets
-    batch = (b["obs"], b["action"], b["reward"], b["next_obs"], b["terminated"])
+    batch = as_batch(b)
     tx = optax.flatten(optax.adam(1e-3))
 
     @functools.cache
@@ -256,16 +264,17 @@ def test_update_wiring_matches_a_manual_sac_step(update_setup, network="simba"):
 
     @jax.jit
     def manual_step(learner, key):
-        obs, action, reward, next_obs, terminated = batch
         k_next, k_pi = jax.random.split(key)
         p = learner.params
         alpha = jnp.exp(p["alpha"]["log_alpha"])
+        shape = batch.action.shape
+        loss_args = sac.Args(gamma=0.9, log_std_min=BOUNDS[0], log_std_max=BOUNDS[1])
         (qf, _), g = jax.value_and_grad(sac.critic_loss, has_aux=True)(
-            p["critic"], learner.target_params["critic"], p["actor"], alpha, obs, action, reward, next_obs,
-            terminated, jax.random.normal(k_next, action.shape), 0.9, BOUNDS)
+            p["critic"], learner.target_params["critic"], p["actor"], alpha, batch, jax.random.normal(k_next, shape),
+            loss_args)
         after_critic = sac.adam_step(tx, learner, "critic", g)
         (al, log_pi), g = jax.value_and_grad(sac.actor_loss, has_aux=True)(
-            p["actor"], after_critic.params["critic"], alpha, obs, jax.random.normal(k_pi, action.shape), BOUNDS)
+            p["actor"], after_critic.params["critic"], alpha, batch, jax.random.normal(k_pi, shape), loss_args)
         manual = sac.adam_step(tx, after_critic, "actor", g)
         alpha_l, g = jax.value_and_grad(sac.alpha_loss)(p["alpha"], log_pi, -float(ACT))
         return after_critic, sac.adam_step(tx, manual, "alpha", g), qf, al, alpha_l, log_pi, alpha
@@ -297,7 +306,7 @@ def test_plain_network_family(nets):
     params = jax.jit(lambda k: sac.init_params(k, args, OBS, ACT))(jax.random.PRNGKey(0))
     assert len(params["actor"]["layers"]) == 3 and params["actor"]["layers"][-1]["w"].shape == (16, 2 * ACT)
     assert len(params["critic"]["layers"]) == 5 and params["critic"]["layers"][0]["w"].shape == (2, OBS + ACT, 16)
-    loss, log_pi = sac.actor_loss(params["actor"], params["critic"], 0.3, b["obs"], b["noise"], BOUNDS)
+    loss, log_pi = sac.actor_loss(params["actor"], params["critic"], 0.3, as_batch(b), b["noise"], BOUNDS_ARGS)
     a, lp = np_sample(params["actor"], b["obs"], b["noise"])
     np.testing.assert_allclose(np.asarray(log_pi), lp, rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(float(loss), np.mean(0.3 * lp - np.min(np_q(params["critic"], b["obs"], a), 0)),

@@ -20,16 +20,17 @@ sys.path.insert(0, str(ROOT / "tests"))
 
 import snqf  # noqa: E402
 import simba  # noqa: E402
+from layout import FENCE  # noqa: E402
 from subprocess_env import cpu_env  # noqa: E402
 from toy_env import ToyBandit  # noqa: E402
 
 # `diff flowrl.py snqf.py` may change at most this many lines ('<' plus '>'). The algorithmic change
-# touches, on the FlowRL side: the method's description in the header (~25 lines), 5 Args fields (10),
-# their checks (5), the Q_beta*/V_beta* networks (4), the Q_beta*/V/expectile/gap-weight losses (~30)
-# and their 7 lines in `update`; on the SNQF side the same places, shorter (~45). That was 123 lines
-# when this was written; the bound leaves room for small wording edits, while any drift of the shared
-# ~650 lines (buffer, guards, chunk, evaluation, checkpoints, the Python loop) fails it, as does the
-# section check below.
+# touches, on the FlowRL side: the algorithm box and the method's description in the header (~30 lines),
+# 5 Args fields (10), the Q_beta*/V_beta* networks (4), the Q_beta*/V/expectile/gap-weight losses (~30),
+# their 6 lines in `update` and, below the fence, their checks in validate_args (5); on the SNQF side the same
+# places, shorter (~45). That was 123 lines when this was written, 122 after the re-layout of issue 21; the
+# bound leaves room for small wording edits, while any drift of the shared ~900 lines (buffer, chunk, the
+# infrastructure below the fence) fails it, as does the section check below.
 MAX_CHANGED_LINES = 140
 
 
@@ -45,14 +46,18 @@ def test_diff_against_flowrl_is_only_the_algorithm():
     lines = changed_lines(ROOT / "flowrl.py", ROOT / "snqf.py")
     print(f"diff flowrl.py snqf.py: {len(lines)} changed lines")
     assert len(lines) <= MAX_CHANGED_LINES, "\n".join(lines)
-    # Everything from the replay buffer to the end, bar the update's Q_beta*/V block and the actor_loss
-    # call's arguments, is byte-identical.
+    # Everything from the replay buffer to the end, bar the update's Q_beta*/V block, the actor_loss call's
+    # arguments and the method's own argument checks, is byte-identical.
     flowrl, ours = (ROOT / "flowrl.py").read_text(), (ROOT / "snqf.py").read_text()
-    sections = [("# Replay buffer", "def update("), ('        learner = adam_step(tx, learner, "actor"', "\nif __name__")]
+    sections = [("# Replay buffer", "def update("), ('        learner = adam_step(tx, learner, "actor"', FENCE),
+                (FENCE, "\ndef validate_args("), ("\ndef _flag(", "\nif __name__")]
     for start, end in sections:
         section = lambda text: text[text.index(start):text.index(end, text.index(start))]
         assert section(flowrl) == section(ours), start
     assert flowrl[flowrl.index("\nif __name__"):] == ours[ours.index("\nif __name__"):]
+    # validate_args: the same checks up to the method's own hyperparameters.
+    common = lambda text: text[text.index("\ndef validate_args("):text.index("own hyperparameters")].rsplit("#", 1)[0]
+    assert common(flowrl) == common(ours)
 
 
 def test_weights_are_a_softmax_with_mean_one():
@@ -78,9 +83,10 @@ def test_snqf_actor_loss_matches_numpy():
     obs, action = f32(rng.standard_normal((8, 4))), f32(rng.uniform(-0.99, 0.99, (8, 2)))
     a0_pi, a0_cfm = f32(np.clip(rng.standard_normal((8, 2)), -1, 1)), f32(np.clip(rng.standard_normal((8, 2)), -1, 1))
     t = f32(rng.uniform(0, 1, 8))
-    end = snqf.cfm_endpoint(action, "pretanh", 1e-6)
-    loss, aux = snqf.actor_loss(params["actor"], params["critic"], obs, action, end, a0_pi, a0_cfm, t,
-                                0.1, 1.0, True, 1)
+    zeros = np.zeros(8, np.float32)
+    batch = snqf.Batch(obs, action, zeros, obs, zeros)
+    args = snqf.Args(lam=0.1, alpha=1.0, alpha_relative=True, flow_steps=1, cfm_target="pretanh", action_eps=1e-6)
+    loss, aux = snqf.actor_loss(params["actor"], params["critic"], batch, a0_pi, a0_cfm, t, args)
 
     def q_np(a):
         return np.asarray(simba.apply_ensemble(params["critic"], np.concatenate([obs, a], -1)))[..., 0].min(0)

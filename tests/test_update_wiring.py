@@ -64,39 +64,35 @@ def manual(name, mod, args, tx, batch, learner, key):
     """The update written out step by step -> {"critic step": params after the critic-side steps, "policy step":
     params after the actor step, "targets": after Polyak}, and the same under deliberate departures (partners):
     "actor reads old critic", "actor reads old qbeta", "value reads online qbeta", "other polyak convention"."""
-    obs, action, reward, next_obs, terminated = batch
     k_next, k_pi, k_cfm, k_t = jax.random.split(key, 4)
     p, tp, opt = dict(learner.params), learner.target_params, dict(learner.opt_state)
-    shape = action.shape
+    shape = batch.action.shape
     out = {}
-    g = jax.grad(lambda c: mod.critic_loss(c, tp["critic"], p["actor"], obs, action, reward, next_obs, terminated,
-                                           mod.flow_noise(k_next, shape), args.gamma, args.flow_steps)[0])(p["critic"])
+    g = jax.grad(lambda c: mod.critic_loss(c, tp["critic"], p["actor"], batch, mod.flow_noise(k_next, shape),
+                                           args)[0])(p["critic"])
     new = {**p}
     new["critic"], opt["critic"] = adam(tx, p["critic"], opt["critic"], g)
     if name == "flowrl":
         # Q_beta* towards r + gamma V_beta*(s') with V_beta* as it was; then V_beta* towards the Q_beta* TARGET.
-        g = jax.grad(mod.qbeta_loss)(p["qbeta"], p["value"], obs, action, reward, next_obs, terminated, args.gamma)
+        g = jax.grad(mod.qbeta_loss)(p["qbeta"], p["vbeta"], batch, args)
         new["qbeta"], opt["qbeta"] = adam(tx, p["qbeta"], opt["qbeta"], g)
 
         def value_step(qbeta):
-            g = jax.grad(mod.value_loss)(p["value"], qbeta, obs, action, args.expectile)
-            return adam(tx, p["value"], opt["value"], g)[0]
+            g = jax.grad(mod.value_loss)(p["vbeta"], qbeta, batch, args)
+            return adam(tx, p["vbeta"], opt["vbeta"], g)[0]
 
-        new["value"] = value_step(tp["qbeta"])
+        new["vbeta"] = value_step(tp["qbeta"])
         out["value reads online qbeta"] = value_step(new["qbeta"])
     out["critic step"] = dict(new)
-    noises = (mod.flow_noise(k_pi, shape), mod.flow_noise(k_cfm, shape), jax.random.uniform(k_t, reward.shape))
-    endpoint = mod.cfm_endpoint(action, args.cfm_target, args.action_eps)
+    noises = (mod.flow_noise(k_pi, shape), mod.flow_noise(k_cfm, shape), jax.random.uniform(k_t, batch.reward.shape))
 
     def actor_step(critic, qbeta=None):
         if name == "flowrl":
             def loss(a):
-                return mod.actor_loss(a, critic, qbeta, obs, action, endpoint, *noises, args.lam, args.weight_min,
-                                      args.weight_max, args.flow_steps)[0]
+                return mod.actor_loss(a, critic, qbeta, batch, *noises, args)[0]
         else:
             def loss(a):
-                return mod.actor_loss(a, critic, obs, action, endpoint, *noises, args.lam, args.alpha,
-                                      args.alpha_relative, args.flow_steps)[0]
+                return mod.actor_loss(a, critic, batch, *noises, args)[0]
         return adam(tx, p["actor"], opt["actor"], jax.grad(loss)(p["actor"]))[0]
 
     new["actor"] = actor_step(new["critic"], new.get("qbeta"))
@@ -120,8 +116,8 @@ def setup(name):
     tx = optax.flatten(optax.adam(args.learning_rate))
     rng = np.random.default_rng(0)
     f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
-    batch = (f32(rng.standard_normal((B, OBS))), f32(rng.uniform(-0.99, 0.99, (B, ACT))), f32(rng.standard_normal(B)),
-             f32(rng.standard_normal((B, OBS))), f32(rng.integers(0, 2, B)))
+    batch = mod.Batch(f32(rng.standard_normal((B, OBS))), f32(rng.uniform(-0.99, 0.99, (B, ACT))),
+                      f32(rng.standard_normal(B)), f32(rng.standard_normal((B, OBS))), f32(rng.integers(0, 2, B)))
     init = fast_jit(lambda k: mod.init_params(k, args, OBS, ACT))
     params = init(jax.random.PRNGKey(0))
     learner = mod.Learner(params, {n: params[n] for n in mod.TARGET_NETWORKS},
@@ -159,7 +155,7 @@ def test_policy_step_is_the_hand_written_sequence(name):
     differs(want["actor reads old critic"], out.params["actor"], "actor on the critic before its step")
     differs(want["other polyak convention"], out.target_params, "Polyak target <- 0.95 target + 0.05 online")
     if name == "flowrl":
-        differs(want["value reads online qbeta"], out.params["value"], "V_beta* on the online Q_beta*")
+        differs(want["value reads online qbeta"], out.params["vbeta"], "V_beta* on the online Q_beta*")
         differs(want["actor reads old qbeta"], out.params["actor"], "actor's weights from the Q_beta* before its step")
 
 
@@ -167,7 +163,7 @@ def test_policy_step_is_the_hand_written_sequence(name):
 def test_critic_only_step_moves_only_the_critics(name):
     mod, tx, batch, learner, upd, key, want = setup(name)
     out, _, policy_metrics = upd(learner, batch, key, jnp.bool_(False))
-    critics = ("critic", "qbeta", "value") if name == "flowrl" else ("critic",)
+    critics = ("critic", "qbeta", "vbeta") if name == "flowrl" else ("critic",)
     for n in learner.params:
         if n in critics:
             leaves_close(out.params[n], want["critic step"][n], **TOL)
@@ -191,7 +187,7 @@ def test_policy_frequency_schedule_of_a_chunk(name, monkeypatch):
     """Update number k of a chunk (k = i * updates_per_step + j at env step i) is a policy step iff
     k % policy_frequency == 0; the actor and the targets move on exactly those updates, the critic on all.
     Also, from the script's own `init`: Q_beta* starts as a copy of the critic, every target as its network.
-    (snqf.py's guarded_update and chunk are byte-identical to flowrl.py's: tests/test_snqf.py checks that, so
+    (snqf.py's learn and chunk are byte-identical to flowrl.py's: tests/test_snqf.py checks that, so
     one compile of this chunk, FlowRL's, covers both.)"""
     mod = importlib.import_module(name)
     calls = []

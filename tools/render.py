@@ -9,10 +9,10 @@ r"""Render one evaluation episode of a trained policy on g1-window-v0 as a GIF (
 script (seeded by --seed), for demos and for checking the renderer without a trained run.
 
 The checkpoint is one seed's `checkpoint.npz` (its siblings of other seeds are not read) written by flowrl.py,
-snqf.py, sac.py or ppo.py: numpy arrays named by their key path in the script's TrainState and a JSON header (see
+snqf.py, sac.py or ppo.py: numpy arrays named by their key path in the script's RunnerState and a JSON header (see
 the scripts' save_checkpoint), never a pickle. Its "script" names the module to import (one of the four); its
 "args" rebuild that script's Args; the parameters and the observation normaliser are the first two fields
-(`learner`, `obs_norm`) of the script's TrainState, whose structure comes from `jax.eval_shape` of the script's
+(`learner`, `obs_norm`) of the script's RunnerState, whose structure comes from `jax.eval_shape` of the script's
 own `make_train(args, env).init` (nothing is compiled for that). The action is the deterministic one of each
 script's `evaluate`, always (whatever --eval-deterministic the run used): flowrl/snqf integrate the flow from
 a^0 = 0, sac takes tanh of the Gaussian mean, ppo the Gaussian mean.
@@ -25,7 +25,7 @@ needs no OpenGL: MUJOCO_GL=disable unless MUJOCO_GL is set). It is an .npz of th
 {"format": "g1-policy-2", "script", "args", "global_step", "run_name", "arrays": [[name, shape, dtype], ...]}.
 load_policy and the command line take a policy file wherever they take a checkpoint. Either is read without
 pickle (a pickle, e.g. a checkpoint.pkl or policy.pkl of an older version, is refused unread: unpickling runs any
-code a file carries), and its arrays are checked against the script's TrainState template (names, shapes, dtypes,
+code a file carries), and its arrays are checked against the script's RunnerState template (names, shapes, dtypes,
 finite values) before anything is compiled; a policy file's actions are exactly those of its checkpoint.
 
 Rollout: the MJX env (`g1_window_env.G1WindowEnv`, impl "jax", one env) starts from `env.reset` (jitted; with
@@ -358,7 +358,7 @@ _TEMPLATES = {}
 
 
 def train_state_template(mod, args, env):
-    """jax.eval_shape of the script's make_train(args, env).init: the TrainState's structure and shapes (traced,
+    """jax.eval_shape of the script's make_train(args, env).init: the RunnerState's structure and shapes (traced,
     not compiled; cached, as tracing the env's reset takes seconds)."""
     key = (mod.__name__, repr(args), env)
     if key not in _TEMPLATES:
@@ -369,7 +369,7 @@ def train_state_template(mod, args, env):
 def _policy_arrays(path, env, header: dict):
     """(mod, args, names, arrays, treedef) of a checkpoint or a policy file whose header was read (_read_header):
     the actor's and the normaliser's arrays by name, as in the checkpoint (".learner.params['actor']...",
-    ".obs_norm.mean", ...), checked against the script's TrainState template: names, shapes, dtypes, finite values.
+    ".obs_norm.mean", ...), checked against the script's RunnerState template: names, shapes, dtypes, finite values.
     `treedef` rebuilds (actor params, RSNormState) from the arrays in the order of `names`."""
     mod = _script_module(header.get("script"))
     if header["format"] == POLICY_FORMAT:
@@ -381,7 +381,7 @@ def _policy_arrays(path, env, header: dict):
     env = make_env() if env is None else env
     template = train_state_template(mod, args, env)
     if type(template)._fields[:2] != ("learner", "obs_norm"):
-        raise ValueError(f"{mod.__name__}.TrainState no longer starts with (learner, obs_norm); update tools/render.py")
+        raise ValueError(f"{mod.__name__}.RunnerState no longer starts with (learner, obs_norm); update tools/render.py")
     head = (template.learner.params["actor"], template.obs_norm)
     keystr = jax.tree_util.keystr
     want = [(ACTOR + keystr(k), s) for k, s in jax.tree_util.tree_flatten_with_path(head[0])[0]]
@@ -405,7 +405,7 @@ def _policy_arrays(path, env, header: dict):
 def policy_parts(path, env: G1WindowEnv | None = None, header: dict | None = None):
     """(mod, args, actor_params, obs_norm) of a checkpoint.npz or a policy file: the script's module, its Args,
     learner.params["actor"] and the observation normaliser (a simba.RSNormState), as jax arrays, after checking
-    the file's arrays against the script's TrainState template (names, shapes, dtypes, finite values). `env`
+    the file's arrays against the script's RunnerState template (names, shapes, dtypes, finite values). `env`
     (built if None) only gives the template's shapes; `header`: the file's header when already read."""
     header = _read_header(path) if header is None else header
     mod, args, _, arrays, treedef = _policy_arrays(path, env, header)
@@ -415,7 +415,7 @@ def policy_parts(path, env: G1WindowEnv | None = None, header: dict | None = Non
 
 def load_policy(path, env: G1WindowEnv | None = None):
     """(args, policy_fn) of a checkpoint.npz or a policy file (export_policy): the script's Args and its
-    deterministic evaluation policy (see make_policy). `env` (built if None) only gives the TrainState template's
+    deterministic evaluation policy (see make_policy). `env` (built if None) only gives the RunnerState template's
     shapes."""
     mod, args, actor, obs_norm = policy_parts(path, env)
     return args, make_policy(mod, args, actor, obs_norm)

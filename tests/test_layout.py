@@ -1,0 +1,94 @@
+"""The layout of the four scripts (issue 21): a header that is the algorithm only, `Args` with the algorithm's
+fields first, the algorithm (networks, losses, buffer, update, make_train) above one fence line, and below it
+the infrastructure, byte-identical in all four scripts bar each script's own argument checks."""
+
+import ast
+import importlib
+import sys
+
+import pytest
+
+from layout import FENCE, ROOT, SCRIPTS, shared_infrastructure, split
+
+sys.path.insert(0, str(ROOT))
+
+RUN_FIELDS = {"exp_name", "seed", "num_seeds", "num_devices", "impl", "total_timesteps", "steps_per_chunk",
+              "iterations_per_chunk", "num_eval_envs", "eval_every", "eval_max_steps", "eval_deterministic",
+              "checkpoint_every", "save_buffer", "time_limit", "resume", "tensorboard", "track", "wandb_project_name"}
+# Defined above the fence, in this order, in every script (the skeleton).
+SKELETON = ["Args", "init_params", "Batch", "Learner", "update", "RunnerState", "TrainFns", "make_train"]
+# Defined below it: the infrastructure a learner may skip.
+INFRASTRUCTURE = ["validate_args", "validate_shared_args", "nonfinite_guard", "guard_names", "seed_by_seed",
+                  "evaluate_episodes", "save_checkpoint", "load_checkpoints", "write_events", "batched", "over_seeds",
+                  "run"]
+
+
+def texts() -> dict:
+    return {name: (ROOT / f"{name}.py").read_text() for name in SCRIPTS}
+
+
+def top_level_names(source: str) -> list:
+    names = []
+    for node in ast.parse(source).body:
+        if isinstance(node, (ast.FunctionDef, ast.ClassDef)):
+            names.append(node.name)
+        elif isinstance(node, ast.Assign):
+            names += [t.id for t in node.targets if isinstance(t, ast.Name)]
+    return names
+
+
+def test_the_infrastructure_is_identical_in_the_four_scripts():
+    shared = {name: shared_infrastructure(text) for name, text in texts().items()}
+    for name in SCRIPTS[1:]:
+        assert shared[name] == shared["flowrl"], name
+    assert '\nif __name__ == "__main__":' in shared["flowrl"] and "\ndef run(" in shared["flowrl"]
+
+
+def test_algorithm_above_the_fence_infrastructure_below():
+    for name, text in texts().items():
+        above, below = split(text)
+        above_names, below_names = top_level_names(above), top_level_names(below)
+        assert [n for n in above_names if n in SKELETON] == SKELETON, name
+        assert all(n in below_names for n in INFRASTRUCTURE), (name, set(INFRASTRUCTURE) - set(below_names))
+        assert not set(above_names) & set(below_names), name
+        # The fence's notes hold the mechanics that the header leaves out.
+        assert "jax.shard_map" in below and "lax.scan" in below and "Non-finite guards" in below, name
+
+
+def test_header_is_the_algorithm_box_then_equations_and_deviations():
+    for name, text in texts().items():
+        mod = importlib.import_module(name)
+        header = mod.__doc__
+        for mechanics in ("shard_map", "custom_vmap", "scratch row", "lax.scan over"):  # (test_docs: no SPEC)
+            assert mechanics not in header, (name, mechanics)
+        assert "docs/ALGORITHMS.md" in header and "below the fence" in header, name
+        # The box: the first indented block, 6-10 lines, naming functions of the script in the order they run.
+        blocks = header.split("\n\n")
+        box = next(b for b in blocks if b.startswith("    "))
+        assert 6 <= len(box.splitlines()) <= 10, (name, box)
+        called = [word for line in box.splitlines() for word in line.replace(",", " ").split()
+                  if word.endswith("_loss") or word in ("collect", "rollout", "gae", "evaluate", "update")]
+        assert called and all(f"def {word}(" in text or f"`{word}`" in box for word in called), (name, called)
+
+
+@pytest.mark.parametrize("name", SCRIPTS)
+def test_args_put_the_algorithm_first(name):
+    source = (ROOT / f"{name}.py").read_text()
+    (args,) = [n for n in ast.parse(source).body if isinstance(n, ast.ClassDef) and n.name == "Args"]
+    fields = [(node.lineno, node.target.id) for node in args.body if isinstance(node, ast.AnnAssign)]
+    lines = source.splitlines()
+    (marker,) = [i + 1 for i in range(args.lineno, args.end_lineno) if lines[i].startswith("    # --- run and scale")]
+    algorithm = [f for line, f in fields if line < marker]
+    run = [f for line, f in fields if line > marker]
+    assert algorithm and not set(algorithm) & RUN_FIELDS, name
+    assert set(run) <= RUN_FIELDS and {"seed", "total_timesteps", "resume"} <= set(run), name
+    # The order changes tyro's --help only: every field is still there, under its name.
+    mod = importlib.import_module(name)
+    assert sorted(algorithm + run) == sorted(f.name for f in mod.dataclasses.fields(mod.Args))
+
+
+def test_one_fence_line_and_the_same_names():
+    for name, text in texts().items():
+        assert text.count(FENCE) == 1, name
+        for old in ("TrainState", "random_until", "guarded_update", '"value":', 'params["value"]'):
+            assert old not in text, (name, old)
