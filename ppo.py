@@ -370,6 +370,7 @@ def make_train(args: Args, env, eval_env=None) -> TrainFns:
         params = init_params(key, args, obs_size, action_size)
         return Learner(params, tx.init(params))
 
+    # what the non-finite guard checks: the metrics of one abstract update, and every network
     example = Batch(jnp.zeros((2, obs_size)), jnp.zeros((2, action_size)), *[jnp.zeros(2)] * 4)
     guarded = guard_names(functools.partial(update, args, tx), init_learner, example, jnp.float32(1.0))
 
@@ -610,16 +611,16 @@ def guard_init(names: list) -> dict:
     return dict(nonfinite_env_steps=zero, error_step=zero - 1, error={name: jnp.zeros((), bool) for name in names})
 
 
-def nonfinite_guard(args: Args, state, learner, metrics: dict, learning=True):
+def nonfinite_guard(args: Args, state, learner, metrics: dict, after_warmup=True):
     """`state` with `learner`, an update's result, in place of state.learner, unless that update is discarded:
-    where not `learning` (the warm-up), or where one of `metrics` or of the learner's parameters is non-finite;
+    where not `after_warmup`, or where one of `metrics` or of the learner's parameters is non-finite;
     the first such update's global step and quantities are recorded (error_step, error).
 
     Returns (state, accepted, nonfinite): whether the update was kept, and whether it was rejected as non-finite."""
     bad = {name: ~jnp.isfinite(v) for name, v in metrics.items()}
     bad.update({f"params/{name}": ~_all_finite(p) for name, p in learner.params.items()})
-    nonfinite = jnp.any(jnp.stack(list(bad.values()))) & learning
-    accepted = ~nonfinite & learning
+    nonfinite = jnp.any(jnp.stack(list(bad.values()))) & after_warmup
+    accepted = ~nonfinite & after_warmup
     learner = jax.tree.map(lambda new, old: jnp.where(accepted, new, old), learner, state.learner)
     first = nonfinite & (state.error_step < 0)
     state = state._replace(

@@ -425,7 +425,7 @@ class TrainFns(NamedTuple):
     evaluate: Callable  # (RunnerState, key) -> metrics
     train: Callable     # key -> (RunnerState, metrics of every chunk (warm-up included) and the final evaluation)
     num_chunks: int     # chunks to reach total_timesteps, warm-up included
-    warmup_chunks: int  # chunks until learning has started
+    warmup_chunks: int  # chunks until the warm-up has ended
     warmup_steps: int   # batched env steps of warm-up
 
 
@@ -447,6 +447,7 @@ def make_train(args: Args, env, eval_env=None) -> TrainFns:
         return Learner(params, {name: params[name] for name in TARGET_NETWORKS},
                        {name: tx.init(p) for name, p in params.items()})
 
+    # what the non-finite guard checks: the metrics of one abstract update, and every network
     example = Batch(jnp.zeros((1, obs_size)), jnp.zeros((1, action_size)), jnp.zeros(1), jnp.zeros((1, obs_size)),
                     jnp.zeros(1))
     guarded = guard_names(functools.partial(update, args, tx), init_learner, example, jax.random.PRNGKey(0),
@@ -484,8 +485,9 @@ def make_train(args: Args, env, eval_env=None) -> TrainFns:
                                next_obs=normalize(state.obs_norm, batch.next_obs))
         do_policy = index % args.policy_frequency == 0  # from the scan index, so unbatched under vmap
         learner, metrics, policy_metrics = update(args, tx, state.learner, batch, k_update, do_policy)
+        after_warmup = state.step >= state.warmup_until  # then the buffer holds >= learning_starts transitions
         state, accepted, nonfinite = nonfinite_guard(args, state._replace(key=key), learner,
-                                                     {**metrics, **policy_metrics}, state.step >= state.warmup_until)
+                                                     {**metrics, **policy_metrics}, after_warmup)
         return state, (metrics, policy_metrics, accepted, do_policy & accepted, nonfinite)
 
     def chunk(state: RunnerState):
@@ -669,16 +671,16 @@ def guard_init(names: list) -> dict:
     return dict(nonfinite_env_steps=zero, error_step=zero - 1, error={name: jnp.zeros((), bool) for name in names})
 
 
-def nonfinite_guard(args: Args, state, learner, metrics: dict, learning=True):
+def nonfinite_guard(args: Args, state, learner, metrics: dict, after_warmup=True):
     """`state` with `learner`, an update's result, in place of state.learner, unless that update is discarded:
-    where not `learning` (the warm-up), or where one of `metrics` or of the learner's parameters is non-finite;
+    where not `after_warmup`, or where one of `metrics` or of the learner's parameters is non-finite;
     the first such update's global step and quantities are recorded (error_step, error).
 
     Returns (state, accepted, nonfinite): whether the update was kept, and whether it was rejected as non-finite."""
     bad = {name: ~jnp.isfinite(v) for name, v in metrics.items()}
     bad.update({f"params/{name}": ~_all_finite(p) for name, p in learner.params.items()})
-    nonfinite = jnp.any(jnp.stack(list(bad.values()))) & learning
-    accepted = ~nonfinite & learning
+    nonfinite = jnp.any(jnp.stack(list(bad.values()))) & after_warmup
+    accepted = ~nonfinite & after_warmup
     learner = jax.tree.map(lambda new, old: jnp.where(accepted, new, old), learner, state.learner)
     first = nonfinite & (state.error_step < 0)
     state = state._replace(
