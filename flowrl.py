@@ -97,9 +97,9 @@ class Args:
     expansion: int = 4
     """SimBa block's inner expansion factor (inner width = expansion * hidden)"""
     critic_blocks: int = 3
-    """SimBa blocks of each critic network"""
+    """SimBa blocks of each critic network (SimBa, docs/ALGORITHMS.md 3: 3)"""
     actor_blocks: int = 2
-    """SimBa blocks of the velocity field (actor)"""
+    """SimBa blocks of the velocity field (actor; SimBa: 2)"""
     flow_steps: int = 1
     """midpoint steps integrating the flow from t = 0 to 1 (2 velocity-field calls each; reference: 1)"""
     cfm_target: str = "pretanh"
@@ -111,19 +111,19 @@ class Args:
     """how cfm(s, a) reduces the squared velocity error over action dims: "sum" (the paper's squared norm) or
     "mean" (both reference codes; 1/37 of the sum on the G1, so it weakens the CFM term against -Q 37-fold)"""
     lam: float = 0.1
-    """lambda of Eq. 2; FlowRL puts it inside the clipped weight: w = clip(lambda exp(...), weight_min, weight_max)"""
+    """lambda of Eq. 2, inside the clipped weight: w = clip(lambda exp(...), weight_min, weight_max) (reference: 0.1)"""
     expectile: float = 0.9
     """expectile tau of V_beta*'s loss (Eq. 4; reference: 0.9, the paper suggests 0.8 for new HumanoidBench tasks)"""
     value_blocks: int = 2
-    """SimBa blocks of V_beta*"""
+    """SimBa blocks of V_beta* (SimBa: 2)"""
     weight_min: float = 1e-3
-    """lower clip of the CFM weight w"""
+    """lower clip of the CFM weight w (the reference JAX code: 1e-3)"""
     weight_max: float = 1.0
-    """upper clip of the CFM weight w"""
+    """upper clip of the CFM weight w (the reference JAX code: 1)"""
     learning_rate: float = 3e-4
     """Adam learning rate of every network (reference: 3e-4)"""
     gamma: float = 0.99
-    """discount factor"""
+    """discount factor (reference: 0.99)"""
     policy_frequency: int = 2
     """critic updates per policy update; the target networks are updated together with the policy (reference: 2)"""
     target_update_rate: float = 0.95
@@ -702,7 +702,8 @@ def guard_names(update_fn: Callable, init_learner: Callable, *inputs) -> list:
     every metric's name, then params/<name> of every network."""
     learner = jax.eval_shape(init_learner, jax.random.PRNGKey(0))
     metrics = jax.eval_shape(update_fn, learner, *inputs)[1:]
-    return sorted({name for m in metrics for name in m}) + [f"params/{name}" for name in sorted(learner.params)]
+    names = sorted({name for returned in metrics for name in returned})
+    return names + [f"params/{name}" for name in sorted(learner.params)]
 
 
 def guard_init(names: list) -> dict:

@@ -602,7 +602,8 @@ def guard_names(update_fn: Callable, init_learner: Callable, *inputs) -> list:
     every metric's name, then params/<name> of every network."""
     learner = jax.eval_shape(init_learner, jax.random.PRNGKey(0))
     metrics = jax.eval_shape(update_fn, learner, *inputs)[1:]
-    return sorted({name for m in metrics for name in m}) + [f"params/{name}" for name in sorted(learner.params)]
+    names = sorted({name for returned in metrics for name in returned})
+    return names + [f"params/{name}" for name in sorted(learner.params)]
 
 
 def guard_init(names: list) -> dict:

@@ -84,7 +84,7 @@ class Args:
     network: str = "simba"
     """network family: "simba" (residual SimBa blocks, docs/ALGORITHMS.md 3) or "plain" (the original FlowRL MLPs)"""
     hidden: int = 512
-    """hidden width of every network"""
+    """hidden width of every network (the reference JAX code: two-layer MLPs of width 256)"""
     expansion: int = 4
     """SimBa block's inner expansion factor (inner width = expansion * hidden)"""
     critic_blocks: int = 3
@@ -104,7 +104,7 @@ class Args:
     learning_rate: float = 3e-4
     """Adam learning rate of every network (Haarnoja et al.: 3e-4)"""
     gamma: float = 0.99
-    """discount factor"""
+    """discount factor (Haarnoja et al. and the reference JAX code: 0.99)"""
     policy_frequency: int = 1
     """critic updates per actor update; the temperature and target networks are updated together with
     the actor (Haarnoja et al.: 1; CleanRL's delayed variant: 2)"""
@@ -637,7 +637,8 @@ def guard_names(update_fn: Callable, init_learner: Callable, *inputs) -> list:
     every metric's name, then params/<name> of every network."""
     learner = jax.eval_shape(init_learner, jax.random.PRNGKey(0))
     metrics = jax.eval_shape(update_fn, learner, *inputs)[1:]
-    return sorted({name for m in metrics for name in m}) + [f"params/{name}" for name in sorted(learner.params)]
+    names = sorted({name for returned in metrics for name in returned})
+    return names + [f"params/{name}" for name in sorted(learner.params)]
 
 
 def guard_init(names: list) -> dict:

@@ -91,9 +91,9 @@ class Args:
     expansion: int = 4
     """SimBa block's inner expansion factor (inner width = expansion * hidden)"""
     critic_blocks: int = 3
-    """SimBa blocks of each critic network"""
+    """SimBa blocks of each critic network (SimBa, docs/ALGORITHMS.md 3: 3)"""
     actor_blocks: int = 2
-    """SimBa blocks of the velocity field (actor)"""
+    """SimBa blocks of the velocity field (actor; SimBa: 2)"""
     flow_steps: int = 1
     """midpoint steps integrating the flow from t = 0 to 1 (2 velocity-field calls each; reference: 1)"""
     cfm_target: str = "pretanh"
@@ -105,7 +105,7 @@ class Args:
     """how cfm(s, a) reduces the squared velocity error over action dims: "sum" (the paper's squared norm) or
     "mean" (both reference codes; 1/37 of the sum on the G1, so it weakens the CFM term against -Q 37-fold)"""
     lam: float = 0.1
-    """lambda: SNQF multiplies the weighted CFM term by it (the weights have mean 1)"""
+    """lambda: SNQF multiplies the weighted CFM term by it (the weights have mean 1; FlowRL's reference: 0.1)"""
     alpha: float = 1.0
     """temperature of the weights softmax(Qbar / alpha); in units of the batch std of Qbar (see alpha_relative)"""
     alpha_relative: bool = True
@@ -113,7 +113,7 @@ class Args:
     learning_rate: float = 3e-4
     """Adam learning rate of every network (reference: 3e-4)"""
     gamma: float = 0.99
-    """discount factor"""
+    """discount factor (reference: 0.99)"""
     policy_frequency: int = 2
     """critic updates per policy update; the target networks are updated together with the policy (reference: 2)"""
     target_update_rate: float = 0.95
@@ -662,7 +662,8 @@ def guard_names(update_fn: Callable, init_learner: Callable, *inputs) -> list:
     every metric's name, then params/<name> of every network."""
     learner = jax.eval_shape(init_learner, jax.random.PRNGKey(0))
     metrics = jax.eval_shape(update_fn, learner, *inputs)[1:]
-    return sorted({name for m in metrics for name in m}) + [f"params/{name}" for name in sorted(learner.params)]
+    names = sorted({name for returned in metrics for name in returned})
+    return names + [f"params/{name}" for name in sorted(learner.params)]
 
 
 def guard_init(names: list) -> dict:
