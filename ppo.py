@@ -10,6 +10,7 @@ jitted together on the device.
       gae                    advantages A_t and value targets R_t, a reverse scan over the rollout
       update_epochs times, over num_minibatches minibatches of the reshuffled rollout (`update`):
         ppo_loss             L_pi - ent_coef H + vf_coef L_V; one Adam step after clipping the gradient norm
+      (with --target-kl, the remaining epochs are skipped once an epoch ends with approx_kl > target_kl)
     evaluate every eval_every env steps (a = mu(s))
 
 Policy: pi_theta(a|s) = N(mu_theta(s), diag(sigma^2)), log sigma a state-independent parameter vector
@@ -141,6 +142,9 @@ class Args:
     num_minibatches: int = 32
     """minibatches per epoch; each holds num_envs * num_steps / num_minibatches transitions (2,048 at the defaults;
     both references: 32 minibatches)"""
+    target_kl: float | None = None
+    """skip an iteration's remaining epochs once an epoch's last minibatch has approx_kl above this (CleanRL's
+    early stop; off by default, as in both references; CleanRL suggests 0.015)"""
     # --- run and scale -------------------------------------------------------------------------------------
     exp_name: str = os.path.splitext(os.path.basename(__file__))[0]
     """experiment name; each seed logs to runs/<exp_name>__<seed>__<unix time>/"""
@@ -413,12 +417,13 @@ def make_train(args: Args, env, eval_env=None) -> TrainFns:
                                                jax.random.split(k_rollout, args.num_steps))
         return state, traj, episodes
 
-    def learn(state: RunnerState, batch_and_lr):
-        """One minibatch update; undone if non-finite (nonfinite_guard)."""
+    def learn(carry, batch_and_lr):
+        """One minibatch update; undone if non-finite (nonfinite_guard) or once the epochs have stopped."""
+        state, stopped = carry
         batch, learning_rate = batch_and_lr
         learner, metrics = update(args, tx, state.learner, batch, learning_rate)
-        state, accepted, nonfinite = nonfinite_guard(args, state, learner, metrics)
-        return state, (metrics, accepted, nonfinite)
+        state, accepted, nonfinite = nonfinite_guard(args, state, learner, metrics, ~stopped)
+        return (state, stopped), (metrics, accepted, nonfinite)
 
     def iteration(state: RunnerState, _):
         """Rollout of num_steps steps, GAE, then update_epochs x num_minibatches minibatch updates."""
@@ -434,18 +439,25 @@ def make_train(args: Args, env, eval_env=None) -> TrainFns:
         batch = Batch(flat(traj.obs), flat(traj.action), flat(traj.log_prob), flat(traj.value),
                       flat(advantages), flat(returns))
 
-        def epoch(state, _):
+        def epoch(carry, _):
+            state, stopped = carry
             key, k_perm = jax.random.split(state.key)
             perm = jax.random.permutation(k_perm, batch_size)
             minibatches = jax.tree.map(lambda x: x[perm].reshape(args.num_minibatches, minibatch_size, *x.shape[1:]),
                                        batch)
             learning_rates = jnp.full(args.num_minibatches, learning_rate)
-            return jax.lax.scan(learn, state._replace(key=key), (minibatches, learning_rates))
+            (state, stopped), out = jax.lax.scan(learn, (state._replace(key=key), stopped),
+                                                 (minibatches, learning_rates))
+            if args.target_kl is not None:  # CleanRL: break after the epoch whose last minibatch exceeds target_kl
+                stopped = stopped | (out[0]["losses/approx_kl"][-1] > args.target_kl)
+            return (state, stopped), out
 
-        state, (metrics, accepted, nonfinite) = jax.lax.scan(epoch, state, None, length=args.update_epochs)
+        (state, _), (metrics, accepted, nonfinite) = jax.lax.scan(epoch, (state, jnp.bool_(False)), None,
+                                                                  length=args.update_epochs)
         unexplained = jnp.var(returns - traj.value)
         explained = jnp.where(jnp.var(returns) > 0, 1.0 - unexplained / jnp.var(returns), jnp.nan)
         extra = {"losses/explained_variance": explained, "charts/learning_rate": learning_rate,
+                 "charts/update_epochs": jnp.sum(accepted) / args.num_minibatches,
                  "charts/action_std": jnp.mean(jnp.exp(state.learner.params["log_std"])),
                  "charts/reward_scale": (1.0 / jnp.sqrt(state.reward_norm.var[0] + 1e-8) if args.norm_reward
                                          else jnp.float32(1.0))}
@@ -528,6 +540,8 @@ def validate_args(args: Args) -> None:
     _need(math.isfinite(args.max_grad_norm) and args.max_grad_norm > 0,
           f"--max-grad-norm must be a positive finite number, got {args.max_grad_norm!r}")
     _need(math.isfinite(args.init_log_std), f"--init-log-std must be finite, got {args.init_log_std!r}")
+    _need(args.target_kl is None or (math.isfinite(args.target_kl) and args.target_kl > 0),
+          f"--target-kl must be a positive finite number (or left out: no early stop), got {args.target_kl!r}")
     batch = args.num_envs * args.num_steps
     _need(batch % args.num_minibatches == 0,
           f"--num-envs * --num-steps ({args.num_envs} * {args.num_steps} = {batch}) must be divisible by "

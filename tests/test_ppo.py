@@ -285,6 +285,38 @@ def test_toy_bandit_learns_the_optimal_action_with_vmapped_train(toy):
     assert float(metrics["losses/approx_kl"][0, -1]) < 0.1 and float(metrics["charts/action_std"][0, -1]) < 0.5
 
 
+def test_target_kl_stops_the_epochs_as_cleanrl(toy):
+    """--target-kl: after an epoch whose last minibatch has approx_kl > target_kl the iteration's remaining epochs are
+    skipped. A tiny target leaves exactly the learner of --update-epochs 1 (the first epoch's updates, then none),
+    and logs one epoch; a huge one the learner of no early stop, with all four epochs logged."""
+    small = dict(TOY, num_seeds=1, total_timesteps=64 * 8)
+
+    def one_chunk(fns):
+        state, metrics = jax.jit(fns.chunk)(fns.init(jax.random.PRNGKey(3)))
+        return jax.device_get(state.learner), jax.device_get(metrics)
+
+    def close(a, b):
+        for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6, atol=1e-7)
+
+    env = toy["env"]
+    stopped, m_stopped = one_chunk(ppo.make_train(ppo.Args(**small, target_kl=1e-12), env))
+    one_epoch, m_one = one_chunk(ppo.make_train(ppo.Args(**{**small, "update_epochs": 1}), env))
+    never, m_never = one_chunk(ppo.make_train(ppo.Args(**small, target_kl=1e9), env))
+    full, m_full = one_chunk(toy["fns"])
+    close(stopped, one_epoch)
+    close(never, full)
+    assert float(m_stopped["charts/update_epochs"]) == 1.0 and float(m_never["charts/update_epochs"]) == 4.0
+    assert float(m_full["charts/update_epochs"]) == 4.0 and float(m_one["charts/update_epochs"]) == 1.0
+    assert float(m_stopped["losses/approx_kl"]) > 1e-12  # the first epoch did move the policy
+    # the early stop changes the result: four epochs move the learner further than one
+    assert any(not np.allclose(x, y) for x, y in zip(jax.tree.leaves(full.params), jax.tree.leaves(stopped.params)))
+    with pytest.raises(ValueError, match="--target-kl"):
+        ppo.validate_args(ppo.Args(target_kl=0.0))
+    with pytest.raises(ValueError, match="--target-kl"):
+        ppo.validate_args(ppo.Args(target_kl=float("nan")))
+
+
 def test_toy_run_logs_checkpoints_and_resumes_exactly(toy, tmp_path, monkeypatch):
     """ppo.run on the toy env: CleanRL metric names, eval/checkpoint cadence, and a resume from the checkpoint at
     50 iterations that reproduces an uninterrupted 60-iteration run bit for bit (both seeds); the TensorBoard
