@@ -1,13 +1,15 @@
 """Compile a test's own programs at XLA's lowest CPU optimisation level (the in-process counterpart of
 subprocess_env.FAST_COMPILE): on 2 cores FlowRL's update compiles in 3.1 s instead of 7.8 s and runs 1.5x
-slower, the right trade for tests that train for seconds. Only the XLA backend's code generation changes, not
-the program: the results are those of the same computation (tests compare them with tolerances or with runs
-compiled the same way, never bit-for-bit against a default-compiled run)."""
+slower, the right trade for tests that train for seconds; like FAST_COMPILE, with XLA's older loop emitters,
+which compile faster still. Only the XLA backend's code generation changes, not the program: the results are
+those of the same computation (tests compare them with tolerances or with runs compiled the same way, never
+bit-for-bit against a default-compiled run)."""
 
 import jax
 import numpy as np
 
-FAST_OPTIONS = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+FAST_OPTIONS = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True,
+                "xla_cpu_use_fusion_emitters": False}
 
 
 class fast_jit:

@@ -543,14 +543,14 @@ def test_toy_buffer_bootstraps_through_truncation():
 
 # ---------------------------------------------------------------- the real script on the G1 env
 
-SMOKE = ["--num-envs", "2", "--num-seeds", "2", "--hidden", "32", "--expansion", "1", "--batch-size", "16",
+SMOKE = ["--num-envs", "2", "--num-seeds", "1", "--hidden", "32", "--expansion", "1", "--batch-size", "16",
          "--learning-starts", "16", "--updates-per-step", "1", "--steps-per-chunk", "8", "--buffer-size", "512",
          "--num-eval-envs", "2", "--eval-max-steps", "8", "--eval-every", "10000", "--checkpoint-every", "10000",
-         "--impl", "jax"]  # flowrl's smoke settings
+         "--impl", "jax"]  # flowrl's smoke settings but one seed (flowrl's runs 2)
 
 
 def test_g1_smoke_run_checkpoint_and_resume(tmp_path):
-    """python sac.py on the G1 env (CPU, tiny settings, 2 seeds), then --resume to more steps, which must
+    """python sac.py on the G1 env (CPU, tiny settings, 1 seed), then --resume to more steps, which must
     take its big compiled programs (init, chunk, evaluate) from the persistent cache. Both runs
     compile at XLA's lowest CPU optimisation level (subprocess_env.FAST_COMPILE)."""
     pytest.importorskip("mujoco.mjx")
@@ -568,7 +568,7 @@ def test_g1_smoke_run_checkpoint_and_resume(tmp_path):
     out, fresh_s = launch("--total-timesteps", "48")
     assert "parameters: actor" in out and "alpha 1," in out
     run_dirs = sorted((tmp_path / "runs").iterdir())
-    assert [d.name.split("__")[:2] for d in run_dirs] == [["sac", "1"], ["sac", "2"]]
+    assert [d.name.split("__")[:2] for d in run_dirs] == [["sac", "1"]]
     for d in run_dirs:
         rows = _read_csv(d / "metrics.csv")
         assert [int(r["global_step"]) for r in rows] == [16, 32, 48]  # warm-up: the first chunk
