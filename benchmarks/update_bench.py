@@ -15,6 +15,7 @@ import json
 import os
 import sys
 import time
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -25,11 +26,20 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 OBS, ACT = 107, 37  # g1-window-v0
 
 
+class GuardState(NamedTuple):  # the fields of a RunnerState that nonfinite_guard reads and writes
+    learner: Any
+    step: jax.Array
+    error_step: jax.Array
+    error: dict
+
+
 def bench(name: str, batch_size: int, scan: int, repeats: int, rows: int = 65536, precision: str = "default",
-          **overrides) -> dict:
+          guard: bool = False, **overrides) -> dict:
     """Time `scan` updates per call; `precision` is jax.default_matmul_precision for every matmul of the update
     ("default": XLA's choice for float32 on the device; "bfloat16": bf16 operands, float32 parameters and
-    optimiser state). FLOPs per update come from XLA's cost analysis of the compiled scan."""
+    optimiser state). With `guard`, every update goes through the script's nonfinite_guard as in its training
+    chunk (finiteness of every metric and parameter, then a select over the whole learner). FLOPs per update
+    come from XLA's cost analysis of the compiled scan (of the update alone)."""
     mod = importlib.import_module(name)
     args = mod.Args(batch_size=batch_size, **overrides)
     tx = optax.flatten(optax.adam(args.learning_rate))
@@ -45,15 +55,28 @@ def bench(name: str, batch_size: int, scan: int, repeats: int, rows: int = 65536
         idx = jax.random.randint(k_batch, (batch_size,), 0, rows)
         batch = jax.tree.map(lambda x: x[idx], table)
         learner, m, pm = mod.update(args, tx, learner, batch, k_update, do_policy)
-        return learner, m["losses/qf_loss"]
+        return learner, m["losses/qf_loss"], {**m, **pm}
+
+    names = mod.guard_names(functools.partial(mod.update, args, tx), lambda _: learner,
+                            jax.tree.map(lambda x: x[:1], table), k_run, jnp.bool_(True))
+
+    def guarded_update(state, key, i, do_policy):
+        new, loss, metrics = one_update(state.learner, key, i, do_policy)
+        return mod.nonfinite_guard(args, state, new, metrics)[0], loss
 
     @jax.jit
     def run(learner, key):
-        return jax.lax.scan(lambda l, i: one_update(l, key, i, i % args.policy_frequency == 0), learner,
-                            jnp.arange(scan))
+        if not guard:
+            return jax.lax.scan(lambda l, i: one_update(l, key, i, i % args.policy_frequency == 0)[:2], learner,
+                                jnp.arange(scan))
+        state = GuardState(learner, jnp.zeros((), jnp.int32), **{k: v for k, v in mod.guard_init(names).items()
+                                                                 if k in ("error_step", "error")})
+        state, loss = jax.lax.scan(lambda s, i: guarded_update(s, key, i, i % args.policy_frequency == 0), state,
+                                   jnp.arange(scan))
+        return state.learner, loss
 
     def flops_of_one(do_policy: bool) -> float:  # a constant predicate: XLA keeps only the branch taken
-        f = jax.jit(functools.partial(one_update, i=0, do_policy=do_policy)).lower(learner, k_run).compile()
+        f = jax.jit(lambda l, k: one_update(l, k, 0, do_policy)[:2]).lower(learner, k_run).compile()
         cost = f.cost_analysis()
         cost = cost[0] if isinstance(cost, (list, tuple)) else cost
         return float(cost.get("flops", float("nan"))) if cost else float("nan")
@@ -71,7 +94,7 @@ def bench(name: str, batch_size: int, scan: int, repeats: int, rows: int = 65536
             learner, loss = compiled(learner, jax.random.fold_in(k_run, r + 1))
         loss.block_until_ready()
     seconds = (time.time() - t0) / (repeats * scan)
-    return {"script": name, "batch_size": batch_size, "precision": precision, **overrides,
+    return {"script": name, "batch_size": batch_size, "precision": precision, "guard": guard, **overrides,
             "compile_s": round(compile_s, 1), "ms_per_update": round(1e3 * seconds, 3),
             "updates_per_s": round(1.0 / seconds, 1), "samples_per_s": round(batch_size / seconds),
             "gflop_per_update": round(flops / 1e9, 3), "tflop_per_s": round(flops / seconds / 1e12, 2),
@@ -87,23 +110,25 @@ def main():
     p.add_argument("--hidden", type=int, default=None, help="network width (default: each script's own)")
     p.add_argument("--precisions", nargs="+", default=["default"],
                    help='matmul precisions: "default", "bfloat16", "tensorfloat32", "float32" (jax.default_matmul_precision)')
+    p.add_argument("--guard", nargs="+", type=int, default=[0], choices=[0, 1],
+                   help="1: time each update with the script's per-update nonfinite_guard, as its chunk runs it")
     p.add_argument("--out", default=None, help="append one JSON line per result to this file")
     a = p.parse_args()
     print(f"jax {jax.__version__}, {jax.devices()[0].device_kind}", flush=True)
     overrides = {} if a.hidden is None else {"hidden": a.hidden}
     results = []
     for name in a.scripts:
-        for b, precision in [(b, p) for b in a.batch_sizes for p in a.precisions]:
-            r = bench(name, b, a.scan, a.repeats, precision=precision, **overrides)
+        for b, precision, guard in [(b, p, g) for b in a.batch_sizes for p in a.precisions for g in a.guard]:
+            r = bench(name, b, a.scan, a.repeats, precision=precision, guard=bool(guard), **overrides)
             results.append(r)
             print(json.dumps(r), flush=True)
             if a.out:
                 with open(a.out, "a") as f:
                     f.write(json.dumps({**r, "device": jax.devices()[0].device_kind, "jax": jax.__version__}) + "\n")
-    print(f"\n{'script':8} {'batch':>6} {'precision':>9} {'ms/update':>10} {'updates/s':>10} {'samples/s':>11} "
+    print(f"\n{'script':8} {'batch':>6} {'precision':>9} {'guard':>5} {'ms/update':>10} {'updates/s':>10} {'samples/s':>11} "
           f"{'TFLOP/s':>8} {'compile s':>9}")
     for r in results:
-        print(f"{r['script']:8} {r['batch_size']:>6} {r['precision']:>9} {r['ms_per_update']:>10.3f} "
+        print(f"{r['script']:8} {r['batch_size']:>6} {r['precision']:>9} {r['guard']!s:>5} {r['ms_per_update']:>10.3f} "
               f"{r['updates_per_s']:>10.1f} {r['samples_per_s']:>11,} {r['tflop_per_s']:>8.2f} {r['compile_s']:>9.1f}")
 
 
