@@ -492,13 +492,18 @@ def test_vmap_train_two_seeds():
 # ------------------------------------------------------------------------------------ the real script on G1
 
 def test_g1_smoke_run_and_resume(tmp_path):
-    """python flowrl.py on the G1 env (CPU, tiny settings, 2 seeds), then --resume to more steps.
+    """python flowrl.py on the G1 env (CPU, tiny settings, one seed), then --resume to more steps. (Several seeds
+    in one process run on the toy envs: tests/test_sharding.py, tests/test_shared_buffers.py; with impl='jax' the
+    G1 env has no field that vmap leaves unmapped. A second seed here doubles the tracing of the evaluation, a
+    while_loop batched over the seeds: 26 s instead of 11 s on 2 cores, in each of the two runs.)
 
-    The persistent compilation cache lets the resumed run reuse the first run's MJX compiles; both runs compile
-    at XLA's lowest CPU optimisation level (subprocess_env.FAST_COMPILE)."""
+    The resumed process must take its big compiled programs (init, chunk, evaluate) from the persistent
+    compilation cache; both runs compile at XLA's lowest CPU optimisation level (subprocess_env.FAST_COMPILE).
+    This is the G1 run of the command-line path that every script shares; sac.py's and ppo.py's G1 smoke tests
+    run and resume in-process on one compile."""
     pytest.importorskip("mujoco.mjx")
     env = cpu_env(FAST_COMPILE, cache=tmp_path / "jax_cache")
-    common = ["--num-envs", "2", "--num-seeds", "2", "--hidden", "32", "--expansion", "1", "--batch-size", "16",
+    common = ["--num-envs", "2", "--num-seeds", "1", "--hidden", "32", "--expansion", "1", "--batch-size", "16",
               "--learning-starts", "16", "--updates-per-step", "1", "--steps-per-chunk", "8", "--buffer-size", "512",
               "--num-eval-envs", "2", "--eval-max-steps", "8", "--eval-every", "10000", "--checkpoint-every", "10000",
               "--impl", "jax"]
@@ -508,7 +513,7 @@ def test_g1_smoke_run_and_resume(tmp_path):
     assert first.returncode == 0, first.stdout[-3000:] + first.stderr[-3000:]
     assert "parameters: actor" in first.stdout
     run_dirs = sorted((tmp_path / "runs").iterdir())
-    assert [d.name.split("__")[:2] for d in run_dirs] == [["flowrl", "1"], ["flowrl", "2"]]
+    assert [d.name.split("__")[:2] for d in run_dirs] == [["flowrl", "1"]]
     rows = {d: read_csv(d / "metrics.csv") for d in run_dirs}
     for d, r in rows.items():
         assert (d / "checkpoint.npz").exists()
@@ -524,6 +529,11 @@ def test_g1_smoke_run_and_resume(tmp_path):
                 if v != "":
                     assert math.isfinite(float(v)), (k, v)
         assert r[-1]["eval/episodic_return"] != ""
+    def big_programs():  # the MJX-stepping programs (init, chunk, evaluate); eager ops leave small entries
+        return {p.name for p in (tmp_path / "jax_cache").iterdir() if p.stat().st_size > 500_000}
+
+    compiled = big_programs()
+    assert len(compiled) >= 3, compiled
     second = subprocess.run(script + common + ["--total-timesteps", "80", "--resume",
                                                str(run_dirs[0] / "checkpoint.npz")],
                             cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
@@ -532,3 +542,4 @@ def test_g1_smoke_run_and_resume(tmp_path):
     for d in run_dirs:
         assert [int(x["global_step"]) for x in read_csv(d / "metrics.csv")] == [16, 32, 48, 64, 80]
         assert flowrl.read_checkpoint(str(d / "checkpoint.npz"))["global_step"] == 80
+    assert big_programs() == compiled  # the resumed process compiled nothing new: all from the persistent cache

@@ -24,7 +24,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 import ppo  # noqa: E402
 import simba  # noqa: E402
 from event_files import assert_events_match_csv, event_files  # noqa: E402
-from subprocess_env import FAST_COMPILE, cpu_env  # noqa: E402
+from subprocess_env import cpu_env  # noqa: E402
 from toy_env import ToyBandit  # noqa: E402
 
 
@@ -440,38 +440,39 @@ SMOKE = ["--impl", "jax", "--num-envs", "2", "--num-steps", "4", "--num-minibatc
          "--eval-max-steps", "4", "--checkpoint-every", "8"]
 
 
-def test_g1_smoke_run_checkpoint_and_resume(tmp_path):
-    """Fresh run (2 iterations of 2 envs x 4 steps) and a resume by one iteration, whose compiled code comes from
-    the persistent compilation cache (no new MJX executables). Both runs compile at XLA's lowest CPU
-    optimisation level (subprocess_env.FAST_COMPILE)."""
-    cache = tmp_path / "cache"
-    env = cpu_env(FAST_COMPILE, cache=cache)
+def test_g1_smoke_run_checkpoint_and_resume(tmp_path, monkeypatch, capsys):
+    """ppo.run on the G1 env (2 iterations of 2 envs x 4 steps, the command line SMOKE), then a resume by one
+    iteration from its checkpoint that reuses the compiled programs (one compile for both runs). The
+    command-line path (tyro, the checks before the env build, a resume through a fresh process and the persistent
+    compilation cache) is the same code in every script and runs on G1 in
+    tests/test_flowrl.py::test_g1_smoke_run_and_resume."""
+    pytest.importorskip("mujoco.mjx")
+    import tyro
+    from g1_window_env import EnvConfig, G1WindowEnv
 
-    def launch(*extra):
-        t0 = time.time()
-        r = subprocess.run([sys.executable, str(ROOT / "ppo.py"), *SMOKE, *extra], cwd=tmp_path, env=env,
-                           capture_output=True, text=True, timeout=600)
-        assert r.returncode == 0, r.stdout + r.stderr
-        return r.stdout, time.time() - t0
-
-    def executables():  # the MJX programs (init, chunk, evaluate) are the cache's only entries over 200 kB
-        return sorted(p.name for p in cache.iterdir() if p.stat().st_size > 200_000)
-
-    out, fresh_s = launch("--total-timesteps", "16")
+    monkeypatch.chdir(tmp_path)
+    args = tyro.cli(ppo.Args, args=SMOKE + ["--total-timesteps", "16"])
+    ppo.validate_args(args)
+    env = G1WindowEnv(EnvConfig(impl=args.impl), num_envs=args.num_envs)
+    eval_env = G1WindowEnv(EnvConfig(impl=args.impl), num_envs=args.num_eval_envs)
+    fns = ppo.make_train(args, env, eval_env)
+    assert ppo.run(args, env, eval_env, fns=fns) == 0
+    assert "done: 16 env steps" in capsys.readouterr().out
     (run_dir,) = (tmp_path / "runs").iterdir()
-    assert run_dir.name.startswith("ppo__1__") and "done: 16 env steps" in out
+    assert run_dir.name.startswith("ppo__1__")
     rows = _read_csv(run_dir / "metrics.csv")
     assert [int(r["global_step"]) for r in rows] == [8, 16]
     last = rows[-1]
     assert last["eval/episodic_return"] != "" and last["reward_terms/window_contact_reward"] != ""
     assert all(math.isfinite(float(last[k])) for k in ("losses/value_loss", "losses/policy_loss", "losses/entropy",
                                                        "losses/approx_kl", "losses/clipfrac", "charts/SPS"))
+    assert float(last["charts/update_epochs"]) == 1.0
     assert ppo.read_checkpoint(str(run_dir / "checkpoint.npz"))["global_step"] == 16
-    compiled = executables()
-    assert len(compiled) == 3, compiled
 
-    out, resume_s = launch("--total-timesteps", "24", "--resume", str(run_dir / "checkpoint.npz"))
-    assert "resumed" in out and "at global step 16" in out
+    resumed = tyro.cli(ppo.Args, args=SMOKE + ["--total-timesteps", "24", "--resume",
+                                               str(run_dir / "checkpoint.npz")])
+    ppo.check_checkpoints(resumed.resume, resumed)  # as __main__, before the env build
+    assert ppo.run(resumed, env, eval_env, fns=fns) == 0
+    assert "resumed" in (out := capsys.readouterr().out) and "at global step 16" in out
     assert [int(r["global_step"]) for r in _read_csv(run_dir / "metrics.csv")] == [8, 16, 24]
     assert ppo.read_checkpoint(str(run_dir / "checkpoint.npz"))["global_step"] == 24
-    assert executables() == compiled and resume_s < fresh_s, (resume_s, fresh_s)

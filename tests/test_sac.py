@@ -23,7 +23,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 
 import sac  # noqa: E402
 import simba  # noqa: E402
-from subprocess_env import FAST_COMPILE, cpu_env  # noqa: E402
+from subprocess_env import cpu_env  # noqa: E402
 from toy_env import ToyBandit  # noqa: E402
 
 OBS, ACT, B = 5, 3, 7  # the small shapes every loss test shares
@@ -546,26 +546,27 @@ def test_toy_buffer_bootstraps_through_truncation():
 SMOKE = ["--num-envs", "2", "--num-seeds", "1", "--hidden", "32", "--expansion", "1", "--batch-size", "16",
          "--learning-starts", "16", "--updates-per-step", "1", "--steps-per-chunk", "8", "--buffer-size", "512",
          "--num-eval-envs", "2", "--eval-max-steps", "8", "--eval-every", "10000", "--checkpoint-every", "10000",
-         "--impl", "jax"]  # flowrl's smoke settings but one seed (flowrl's runs 2)
+         "--impl", "jax"]  # flowrl's smoke settings
 
 
-def test_g1_smoke_run_checkpoint_and_resume(tmp_path):
-    """python sac.py on the G1 env (CPU, tiny settings, 1 seed), then --resume to more steps, which must
-    take its big compiled programs (init, chunk, evaluate) from the persistent cache. Both runs
-    compile at XLA's lowest CPU optimisation level (subprocess_env.FAST_COMPILE)."""
+def test_g1_smoke_run_checkpoint_and_resume(tmp_path, monkeypatch, capsys):
+    """sac.run on the G1 env (CPU, tiny settings, the command line SMOKE), then a resume to more steps from its
+    checkpoint that reuses the compiled programs (one compile for both runs, as the issue on CI's time asked).
+    The command-line path itself (tyro, the checks before the env build, a resume through a fresh process and
+    the persistent compilation cache) is the same code in every script and runs on G1 in
+    tests/test_flowrl.py::test_g1_smoke_run_and_resume."""
     pytest.importorskip("mujoco.mjx")
-    cache = tmp_path / "jax_cache"
-    env = cpu_env(FAST_COMPILE, cache=cache)
-    script = [sys.executable, str(ROOT / "sac.py")]
+    import tyro
+    from g1_window_env import EnvConfig, G1WindowEnv
 
-    def launch(*extra):
-        t0 = time.time()
-        r = subprocess.run(script + SMOKE + list(extra), cwd=tmp_path, env=env, capture_output=True, text=True,
-                           timeout=600)
-        assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
-        return r.stdout, time.time() - t0
-
-    out, fresh_s = launch("--total-timesteps", "48")
+    monkeypatch.chdir(tmp_path)
+    args = tyro.cli(sac.Args, args=SMOKE + ["--total-timesteps", "48"])
+    sac.validate_args(args)
+    env = G1WindowEnv(EnvConfig(impl=args.impl), num_envs=args.num_envs)
+    eval_env = G1WindowEnv(EnvConfig(impl=args.impl), num_envs=args.num_eval_envs)
+    fns = sac.make_train(args, env, eval_env)
+    assert sac.run(args, env, eval_env, fns=fns) == 0
+    out = capsys.readouterr().out
     assert "parameters: actor" in out and "alpha 1," in out
     run_dirs = sorted((tmp_path / "runs").iterdir())
     assert [d.name.split("__")[:2] for d in run_dirs] == [["sac", "1"]]
@@ -582,16 +583,14 @@ def test_g1_smoke_run_checkpoint_and_resume(tmp_path):
         assert rows[-1]["eval/episodic_return"] != ""
         assert sac.read_checkpoint(str(d / "checkpoint.npz"))["global_step"] == 48
 
-    def big_programs():  # the MJX-stepping programs; eager ops leave small entries
-        return {p.name for p in cache.iterdir() if p.stat().st_size > 500_000}
-
-    compiled = big_programs()
-    assert len(compiled) >= 3, compiled
-    out, resume_s = launch("--total-timesteps", "80", "--resume", str(run_dirs[0] / "checkpoint.npz"))
-    assert "resumed" in out and "at global step 48" in out
+    resumed = tyro.cli(sac.Args, args=SMOKE + ["--total-timesteps", "80", "--resume",
+                                               str(run_dirs[0] / "checkpoint.npz")])
+    sac.check_checkpoints(resumed.resume, resumed)  # as __main__, before the env build
+    assert sac.run(resumed, env, eval_env, fns=fns) == 0
+    assert "resumed" in capsys.readouterr().out
     assert sorted((tmp_path / "runs").iterdir()) == run_dirs  # same run dirs, appended
     for d in run_dirs:
-        assert [int(r["global_step"]) for r in _read_csv(d / "metrics.csv")] == [16, 32, 48, 64, 80]
+        rows = _read_csv(d / "metrics.csv")
+        assert [int(r["global_step"]) for r in rows] == [16, 32, 48, 64, 80]
+        assert rows[-1]["eval/episodic_return"] != "" and math.isfinite(float(rows[-1]["losses/qf_loss"]))
         assert sac.read_checkpoint(str(d / "checkpoint.npz"))["global_step"] == 80
-    assert big_programs() == compiled  # nothing recompiled
-    print(f"G1 smoke: fresh run {fresh_s:.0f} s, resume {resume_s:.0f} s")
