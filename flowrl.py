@@ -535,8 +535,10 @@ def make_train(args: Args, env, eval_env=None) -> TrainFns:
             state, updates = jax.lax.scan(learn, state, indices)
             return state, (episodes, updates)
 
+        learner_at_start = state.learner
         state, (episodes, (metrics, policy_metrics, accepted, policy_accepted, nonfinite)) = jax.lax.scan(
             iteration, state, jnp.arange(args.steps_per_chunk))
+        state = params_guard(args, learner_at_start, state)
         return state, {**chunk_metrics(state, episodes, nonfinite),
                        **{k: _masked_mean(v, accepted) for k, v in metrics.items()},
                        **{k: _masked_mean(v, policy_accepted) for k, v in policy_metrics.items()}}
@@ -581,9 +583,10 @@ def make_train(args: Args, env, eval_env=None) -> TrainFns:
 #     annotations and XLA partitions the env step (`batched`). Results equal the one-device run's.
 #   * Non-finite guards: transitions with a non-finite obs/action/reward/next_obs are not written to a replay
 #     buffer (they go to a scratch row) and are counted; RSNorm skips a batch holding a non-finite observation;
-#     an update that yields a non-finite loss or parameter is undone (`nonfinite_guard`: the last good
-#     parameters and optimiser state are kept), its step and quantity recorded, and the Python loop stops (exit
-#     code 1) without checkpointing, so the last checkpoint holds good parameters.
+#     an update that yields a non-finite loss is undone (`nonfinite_guard`: the last good parameters and
+#     optimiser state are kept), a chunk that ends with a non-finite parameter is undone as a whole
+#     (`params_guard`: the learner goes back to the chunk's start), the step and quantity are recorded, and the
+#     Python loop stops (exit code 1) without checkpointing, so the last checkpoint holds good parameters.
 
 EVAL_KEYS = ("eval/episodic_return", "eval/episodic_length", "eval/success_rate")
 
@@ -714,12 +717,12 @@ def guard_init(names: list) -> dict:
 
 def nonfinite_guard(args: Args, state, learner, metrics: dict, after_warmup=True):
     """`state` with `learner`, an update's result, in place of state.learner, unless that update is discarded:
-    where not `after_warmup`, or where one of `metrics` or of the learner's parameters is non-finite;
-    the first such update's global step and quantities are recorded (error_step, error).
+    where not `after_warmup`, or where one of its `metrics` (the losses, computed before the step) is non-finite;
+    the first such update's global step and quantities are recorded (error_step, error). The parameters are
+    checked once per chunk, by params_guard, so that no update reduces over every parameter.
 
     Returns (state, accepted, nonfinite): whether the update was kept, and whether it was rejected as non-finite."""
     bad = {name: ~jnp.isfinite(v) for name, v in metrics.items()}
-    bad.update({f"params/{name}": ~_all_finite(p) for name, p in learner.params.items()})
     nonfinite = jnp.any(jnp.stack(list(bad.values()))) & after_warmup
     accepted = ~nonfinite & after_warmup
     learner = jax.tree.map(lambda new, old: jnp.where(accepted, new, old), learner, state.learner)
@@ -727,8 +730,24 @@ def nonfinite_guard(args: Args, state, learner, metrics: dict, after_warmup=True
     state = state._replace(
         learner=learner,
         error_step=jnp.where(first, state.step * args.num_envs, state.error_step),
-        error={name: jnp.where(first, bad[name], v) for name, v in state.error.items()})
+        error={name: jnp.where(first, bad[name], v) if name in bad else v for name, v in state.error.items()})
     return state, accepted, nonfinite
+
+
+def params_guard(args: Args, learner_at_start, state):
+    """At the end of a chunk: if a parameter of state.learner is non-finite (an update with finite losses can
+    still step to inf or NaN; the next update's losses would show it), the whole learner goes back to
+    `learner_at_start`, the chunk's input, and the failure is recorded as nonfinite_guard records its own (at the
+    chunk's last global step unless an earlier update of the chunk was already recorded). The Python loop then
+    stops without checkpointing, so no non-finite parameter is kept or saved."""
+    bad = {f"params/{name}": ~_all_finite(p) for name, p in state.learner.params.items()}
+    restore = jnp.any(jnp.stack(list(bad.values())))
+    learner = jax.tree.map(lambda start, end: jnp.where(restore, start, end), learner_at_start, state.learner)
+    first = restore & (state.error_step < 0)
+    return state._replace(
+        learner=learner,
+        error_step=jnp.where(first, state.step * args.num_envs, state.error_step),
+        error={name: v | (restore & bad[name]) if name in bad else v for name, v in state.error.items()})
 
 
 def rsnorm_update_finite(norm: simba.RSNormState, x: jax.Array) -> simba.RSNormState:

@@ -18,9 +18,9 @@ RUN_FIELDS = {"exp_name", "seed", "num_seeds", "num_devices", "impl", "total_tim
 # Defined above the fence, in this order, in every script (the skeleton).
 SKELETON = ["Args", "init_params", "Batch", "Learner", "update", "RunnerState", "TrainFns", "make_train"]
 # Defined below it: the infrastructure a learner may skip.
-INFRASTRUCTURE = ["validate_args", "validate_shared_args", "nonfinite_guard", "guard_names", "seed_by_seed",
-                  "evaluate_episodes", "save_checkpoint", "load_checkpoints", "write_events", "batched", "over_seeds",
-                  "run"]
+INFRASTRUCTURE = ["validate_args", "validate_shared_args", "nonfinite_guard", "params_guard", "guard_names",
+                  "seed_by_seed", "evaluate_episodes", "save_checkpoint", "load_checkpoints", "write_events",
+                  "batched", "over_seeds", "run"]
 
 
 def texts() -> dict:

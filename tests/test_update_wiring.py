@@ -13,6 +13,7 @@ import functools
 import importlib
 import sys
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -223,3 +224,52 @@ def test_policy_frequency_schedule_of_a_chunk(name, monkeypatch):
     assert [c[1] for c in calls] == expected  # the actor moves on policy updates only
     assert [c[2] for c in calls] == expected  # so do the targets
     assert all(c[3] for c in calls)  # the critic on every update
+
+
+class _Learner(NamedTuple):
+    params: dict
+    opt_state: dict
+
+
+class _State(NamedTuple):
+    learner: _Learner
+    step: jax.Array
+    error_step: jax.Array
+    error: dict
+
+
+@pytest.mark.parametrize("name", ["flowrl", "snqf", "sac", "ppo"])
+def test_params_guard_restores_the_chunk_start_learner(name):
+    """A chunk that ends with a non-finite parameter goes back to the learner it started with (parameters and
+    optimiser state), and the failure is recorded: at the chunk's last global step if nothing was recorded yet,
+    else added to the earlier record. A finite chunk passes unchanged."""
+    mod = importlib.import_module(name)
+    args = mod.Args(num_envs=4)
+    start = _Learner({"actor": {"w": jnp.zeros(3)}, "critic": jnp.zeros(2)}, {"mu": jnp.zeros(5)})
+    end = _Learner({"actor": {"w": jnp.ones(3)}, "critic": jnp.ones(2)}, {"mu": jnp.ones(5)})
+    error = {"losses/qf_loss": jnp.bool_(False), "params/actor": jnp.bool_(False), "params/critic": jnp.bool_(False)}
+    fresh = _State(end, jnp.int32(7), jnp.int32(-1), error)
+
+    kept = mod.params_guard(args, start, fresh)
+    _same(kept.learner, end)
+    assert int(kept.error_step) == -1 and not any(bool(v) for v in kept.error.values())
+
+    broken = end._replace(params={**end.params, "actor": {"w": jnp.array([1.0, jnp.nan, 1.0])}})
+    undone = mod.params_guard(args, start, fresh._replace(learner=broken))
+    _same(undone.learner, start)
+    assert int(undone.error_step) == 7 * 4  # the chunk's last global step
+    assert {k: bool(v) for k, v in undone.error.items()} == {"losses/qf_loss": False, "params/actor": True,
+                                                             "params/critic": False}
+
+    earlier = fresh._replace(learner=broken, error_step=jnp.int32(20),
+                             error={**error, "losses/qf_loss": jnp.bool_(True)})
+    undone = mod.params_guard(args, start, earlier)
+    _same(undone.learner, start)
+    assert int(undone.error_step) == 20  # the first record stays; the parameter is added to it
+    assert {k: bool(v) for k, v in undone.error.items()} == {"losses/qf_loss": True, "params/actor": True,
+                                                             "params/critic": False}
+
+
+def _same(a, b):
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
