@@ -25,6 +25,7 @@ import ppo  # noqa: E402
 import simba  # noqa: E402
 from event_files import assert_events_match_csv, event_files  # noqa: E402
 from subprocess_env import cpu_env  # noqa: E402
+from g1_inprocess import cli_args, g1_envs_and_fns  # noqa: E402
 from toy_env import ToyBandit  # noqa: E402
 
 
@@ -446,16 +447,9 @@ def test_g1_smoke_run_checkpoint_and_resume(tmp_path, monkeypatch, capsys):
     command-line path (tyro, the checks before the env build, a resume through a fresh process and the persistent
     compilation cache) is the same code in every script and runs on G1 in
     tests/test_flowrl.py::test_g1_smoke_run_and_resume."""
-    pytest.importorskip("mujoco.mjx")
-    import tyro
-    from g1_window_env import EnvConfig, G1WindowEnv
-
     monkeypatch.chdir(tmp_path)
-    args = tyro.cli(ppo.Args, args=SMOKE + ["--total-timesteps", "16"])
-    ppo.validate_args(args)
-    env = G1WindowEnv(EnvConfig(impl=args.impl), num_envs=args.num_envs)
-    eval_env = G1WindowEnv(EnvConfig(impl=args.impl), num_envs=args.num_eval_envs)
-    fns = ppo.make_train(args, env, eval_env)
+    args = cli_args(ppo, SMOKE + ["--total-timesteps", "16"])
+    env, eval_env, fns = g1_envs_and_fns(ppo, args)
     assert ppo.run(args, env, eval_env, fns=fns) == 0
     assert "done: 16 env steps" in capsys.readouterr().out
     (run_dir,) = (tmp_path / "runs").iterdir()
@@ -469,9 +463,7 @@ def test_g1_smoke_run_checkpoint_and_resume(tmp_path, monkeypatch, capsys):
     assert float(last["charts/update_epochs"]) == 1.0
     assert ppo.read_checkpoint(str(run_dir / "checkpoint.npz"))["global_step"] == 16
 
-    resumed = tyro.cli(ppo.Args, args=SMOKE + ["--total-timesteps", "24", "--resume",
-                                               str(run_dir / "checkpoint.npz")])
-    ppo.check_checkpoints(resumed.resume, resumed)  # as __main__, before the env build
+    resumed = cli_args(ppo, SMOKE + ["--total-timesteps", "24", "--resume", str(run_dir / "checkpoint.npz")])
     assert ppo.run(resumed, env, eval_env, fns=fns) == 0
     assert "resumed" in (out := capsys.readouterr().out) and "at global step 16" in out
     assert [int(r["global_step"]) for r in _read_csv(run_dir / "metrics.csv")] == [8, 16, 24]

@@ -24,6 +24,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 import sac  # noqa: E402
 import simba  # noqa: E402
 from subprocess_env import cpu_env  # noqa: E402
+from g1_inprocess import cli_args, g1_envs_and_fns  # noqa: E402
 from toy_env import ToyBandit  # noqa: E402
 
 OBS, ACT, B = 5, 3, 7  # the small shapes every loss test shares
@@ -555,16 +556,9 @@ def test_g1_smoke_run_checkpoint_and_resume(tmp_path, monkeypatch, capsys):
     The command-line path itself (tyro, the checks before the env build, a resume through a fresh process and
     the persistent compilation cache) is the same code in every script and runs on G1 in
     tests/test_flowrl.py::test_g1_smoke_run_and_resume."""
-    pytest.importorskip("mujoco.mjx")
-    import tyro
-    from g1_window_env import EnvConfig, G1WindowEnv
-
     monkeypatch.chdir(tmp_path)
-    args = tyro.cli(sac.Args, args=SMOKE + ["--total-timesteps", "48"])
-    sac.validate_args(args)
-    env = G1WindowEnv(EnvConfig(impl=args.impl), num_envs=args.num_envs)
-    eval_env = G1WindowEnv(EnvConfig(impl=args.impl), num_envs=args.num_eval_envs)
-    fns = sac.make_train(args, env, eval_env)
+    args = cli_args(sac, SMOKE + ["--total-timesteps", "48"])
+    env, eval_env, fns = g1_envs_and_fns(sac, args)
     assert sac.run(args, env, eval_env, fns=fns) == 0
     out = capsys.readouterr().out
     assert "parameters: actor" in out and "alpha 1," in out
@@ -583,9 +577,7 @@ def test_g1_smoke_run_checkpoint_and_resume(tmp_path, monkeypatch, capsys):
         assert rows[-1]["eval/episodic_return"] != ""
         assert sac.read_checkpoint(str(d / "checkpoint.npz"))["global_step"] == 48
 
-    resumed = tyro.cli(sac.Args, args=SMOKE + ["--total-timesteps", "80", "--resume",
-                                               str(run_dirs[0] / "checkpoint.npz")])
-    sac.check_checkpoints(resumed.resume, resumed)  # as __main__, before the env build
+    resumed = cli_args(sac, SMOKE + ["--total-timesteps", "80", "--resume", str(run_dirs[0] / "checkpoint.npz")])
     assert sac.run(resumed, env, eval_env, fns=fns) == 0
     assert "resumed" in capsys.readouterr().out
     assert sorted((tmp_path / "runs").iterdir()) == run_dirs  # same run dirs, appended
