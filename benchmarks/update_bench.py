@@ -38,8 +38,8 @@ def bench(name: str, batch_size: int, scan: int, repeats: int, rows: int = 65536
     """Time `scan` updates per call; `precision` is jax.default_matmul_precision for every matmul of the update
     ("default": XLA's choice for float32 on the device; "bfloat16": bf16 operands, float32 parameters and
     optimiser state). With `guard`, every update goes through the script's nonfinite_guard as in its training
-    chunk (finiteness of every metric and parameter, then a select over the whole learner). FLOPs per update
-    come from XLA's cost analysis of the compiled scan (of the update alone)."""
+    chunk (finiteness of its losses, then a select over the whole learner; the once-per-chunk params_guard is
+    left out). FLOPs per update come from XLA's cost analysis of the update alone."""
     mod = importlib.import_module(name)
     args = mod.Args(batch_size=batch_size, **overrides)
     tx = optax.flatten(optax.adam(args.learning_rate))

@@ -12,7 +12,7 @@ for a few chunks, so the compiled code hardly runs):
   start (cpu_env copies os.environ): a program that several tests compile (the same script at the same small
   configuration, the same compile settings) is compiled once. It lives in a fresh directory under the system
   temp, made by the first process (the xdist controller, whose environment the workers inherit) and removed by
-  it at the end. The G1 smoke runs keep their own caches (cpu_env(cache=...)), whose contents they check.
+  it at the end. flowrl.py's G1 smoke run keeps its own cache (cpu_env(cache=...)), whose contents it checks.
 """
 
 import os

@@ -529,6 +529,7 @@ def test_g1_smoke_run_and_resume(tmp_path):
                 if v != "":
                     assert math.isfinite(float(v)), (k, v)
         assert r[-1]["eval/episodic_return"] != ""
+
     def big_programs():  # the MJX-stepping programs (init, chunk, evaluate); eager ops leave small entries
         return {p.name for p in (tmp_path / "jax_cache").iterdir() if p.stat().st_size > 500_000}
 
