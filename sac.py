@@ -124,6 +124,10 @@ class Args:
     (reference: 1 / 1; this default: docs/BENCHMARKS.md section 4)"""
     batch_size: int = 1024
     """minibatch size of every update (reference: 256)"""
+    compute_dtype: str = "float32"
+    """dtype the gradient updates compute the networks in: "float32", or "bfloat16" (bf16 copies of the float32
+    parameters: bf16 matmuls and activations, layer norms in float32; parameters, Adam's state and acting stay
+    float32)"""
     buffer_size: int = 1_000_000
     """replay capacity per seed (circular, on device)"""
     recent_fraction: float = 0.0
@@ -332,6 +336,7 @@ class Learner(NamedTuple):
 
 
 def adam_step(tx, learner: Learner, name: str, grads) -> Learner:
+    grads = simba.cast(grads, jnp.float32)  # gradients of bf16 copies (--compute-dtype) into the float32 Adam
     updates, opt = tx.update(grads, learner.opt_state[name], learner.params[name])
     return learner._replace(params={**learner.params, name: optax.apply_updates(learner.params[name], updates)},
                             opt_state={**learner.opt_state, name: opt})
@@ -343,20 +348,21 @@ def update(args: Args, tx, learner: Learner, batch: Batch, key: jax.Array, do_po
 
     Returns (learner, metrics, policy_metrics); policy_metrics are zeros where do_policy is False."""
     k_next, k_pi = jax.random.split(key)
-    params, targets, shape = learner.params, learner.target_params, batch.action.shape
+    low = functools.partial(simba.cast, dtype=jnp.dtype(args.compute_dtype))  # float32: the identity
+    params, targets, shape = low(learner.params), low(learner.target_params), batch.action.shape
     target_entropy = -shape[-1] if args.target_entropy is None else args.target_entropy
-    alpha = jnp.exp(params["alpha"]["log_alpha"])
+    alpha = jnp.exp(learner.params["alpha"]["log_alpha"])  # float32 whatever --compute-dtype
     (qf_loss, qf_values), grads = jax.value_and_grad(critic_loss, has_aux=True)(
         params["critic"], targets["critic"], params["actor"], alpha, batch, jax.random.normal(k_next, shape), args)
     learner = adam_step(tx, learner, "critic", grads)
     metrics = {"losses/qf_loss": qf_loss, "losses/qf_values": qf_values}
 
     def policy_step(learner):
-        params = learner.params
+        params = low(learner.params)
         (loss, log_pi), grads = jax.value_and_grad(actor_loss, has_aux=True)(
             params["actor"], params["critic"], alpha, batch, jax.random.normal(k_pi, shape), args)
         learner = adam_step(tx, learner, "actor", grads)
-        a_loss, grads = jax.value_and_grad(alpha_loss)(params["alpha"], log_pi, target_entropy)
+        a_loss, grads = jax.value_and_grad(alpha_loss)(learner.params["alpha"], log_pi, target_entropy)
         if args.autotune:
             learner = adam_step(tx, learner, "alpha", grads)
         rate = args.target_update_rate
@@ -548,6 +554,8 @@ def validate_args(args: Args) -> None:
     validate_shared_args(args, ("updates_per_step", "batch_size", "steps_per_chunk", "buffer_size", "recent_window",
                                 "policy_frequency"))
     _need(args.learning_starts >= 0, f"--learning-starts must be >= 0, got {args.learning_starts!r}")
+    _need(args.compute_dtype in ("float32", "bfloat16"),
+          f"--compute-dtype must be 'float32' or 'bfloat16', got {args.compute_dtype!r}")
     _need(0.0 < args.target_update_rate <= 1.0,
           f"--target-update-rate must lie in (0, 1], got {args.target_update_rate!r}")
     _need(isinstance(args.recent_fraction, (int, float)) and 0.0 <= args.recent_fraction <= 1.0,

@@ -21,6 +21,9 @@ kind="plain_actor" (FlowRL policy):
     Dense, LN, ELU, Dense, LN, ELU, Dense
   Plain init: Xavier-uniform weights (the last one times `out_scale`), zero biases.
 
+Mixed precision: `apply` computes in its parameters' dtype, so `apply(cast(params, bf16), x)` runs bf16 matmuls
+and activations (layer-norm statistics in float32, float32 output) on bf16 copies of float32 parameters.
+
 RSNorm (SimBa's running statistics normalisation, as gym's RunningMeanStd): state (mean, var, count)
 starts at (0, 1, 1e-4); a batch with mean m_b, population variance v_b, size n merges by Chan et al.:
     d = m_b - mean, N = count + n, mean' = mean + d n / N,
@@ -59,9 +62,11 @@ def _dense(p, x):
 
 
 def _ln(p, x):
-    mu = jnp.mean(x, axis=-1, keepdims=True)
-    var = jnp.mean(jnp.square(x - mu), axis=-1, keepdims=True)
-    return (x - mu) * jax.lax.rsqrt(var + LN_EPS) * p["scale"] + p["bias"]
+    """Computed in float32 whatever x's dtype (bf16 statistics lose too much), returned in x's dtype."""
+    h = x.astype(jnp.float32)
+    mu = jnp.mean(h, axis=-1, keepdims=True)
+    var = jnp.mean(jnp.square(h - mu), axis=-1, keepdims=True)
+    return ((h - mu) * jax.lax.rsqrt(var + LN_EPS) * p["scale"] + p["bias"]).astype(x.dtype)
 
 
 def init(key, in_dim: int, out_dim: int, hidden: int = 512, num_blocks: int = 2, expansion: int = 4,
@@ -94,8 +99,15 @@ def simba_block(block: dict, x: jax.Array) -> jax.Array:
 
 
 def apply(params: dict, x: jax.Array) -> jax.Array:
-    """(..., in_dim) -> (..., out_dim), any leading batch dims; the kind is read off params' keys."""
-    x = jnp.asarray(x, jnp.float32)
+    """(..., in_dim) -> (..., out_dim) float32, any leading batch dims; the kind is read off params' keys.
+
+    Computes in the parameters' dtype: float32 parameters give the float32 network; bf16 copies (`cast`) give
+    bf16 matmuls and activations, with layer norms in float32 and a float32 output."""
+    x = jnp.asarray(x, jax.tree.leaves(params)[0].dtype)
+    return _apply(params, x).astype(jnp.float32)
+
+
+def _apply(params: dict, x: jax.Array) -> jax.Array:
     if "blocks" in params:
         h = _dense(params["proj"], x)
         for block in params["blocks"]:
@@ -128,6 +140,13 @@ def init_ensemble(key, n: int, *args, **kwargs) -> dict:
 def apply_ensemble(params: dict, x: jax.Array) -> jax.Array:
     """The same x through every member: (..., in_dim) -> (n, ..., out_dim)."""
     return jax.vmap(apply, in_axes=(0, None))(params, x)
+
+
+def cast(params, dtype):
+    """Every leaf of a parameter tree in `dtype`, e.g. bf16 copies of float32 parameters for mixed precision:
+    apply then computes in bf16, and gradients taken with respect to the copies are the float32 parameters'
+    gradients rounded to bf16 (cast them back before the optimiser). Float32 to float32 is the identity."""
+    return jax.tree.map(lambda p: p.astype(dtype), params)
 
 
 def num_params(params) -> int:

@@ -131,6 +131,10 @@ class Args:
     (reference: 1 / 1; this default: docs/BENCHMARKS.md 4.8-4.11)"""
     batch_size: int = 1024
     """minibatch size of every update (reference: 256)"""
+    compute_dtype: str = "float32"
+    """dtype the gradient updates compute the networks in: "float32", or "bfloat16" (bf16 copies of the float32
+    parameters: bf16 matmuls and activations, layer norms in float32; parameters, Adam's state and acting stay
+    float32)"""
     buffer_size: int = 1_000_000
     """replay capacity per seed (circular, on device; reference: 1M)"""
     recent_fraction: float = 0.0
@@ -363,6 +367,7 @@ class Learner(NamedTuple):
 
 
 def adam_step(tx, learner: Learner, name: str, grads) -> Learner:
+    grads = simba.cast(grads, jnp.float32)  # gradients of bf16 copies (--compute-dtype) into the float32 Adam
     updates, opt = tx.update(grads, learner.opt_state[name], learner.params[name])
     return learner._replace(params={**learner.params, name: optax.apply_updates(learner.params[name], updates)},
                             opt_state={**learner.opt_state, name: opt})
@@ -373,14 +378,15 @@ def update(args: Args, tx, learner: Learner, batch: Batch, key: jax.Array, do_po
 
     Returns (learner, metrics, policy_metrics); policy_metrics are zeros where do_policy is False."""
     k_next, k_pi, k_cfm, k_t = jax.random.split(key, 4)
-    params, targets, shape = learner.params, learner.target_params, batch.action.shape
+    low = functools.partial(simba.cast, dtype=jnp.dtype(args.compute_dtype))  # float32: the identity
+    params, targets, shape = low(learner.params), low(learner.target_params), batch.action.shape
     (qf_loss, qf_values), grads = jax.value_and_grad(critic_loss, has_aux=True)(
         params["critic"], targets["critic"], params["actor"], batch, flow_noise(k_next, shape), args)
     learner = adam_step(tx, learner, "critic", grads)
     metrics = {"losses/qf_loss": qf_loss, "losses/qf_values": qf_values}
 
     def policy_step(learner):
-        params = learner.params
+        params = low(learner.params)
         (loss, aux), grads = jax.value_and_grad(actor_loss, has_aux=True)(
             params["actor"], params["critic"], batch, flow_noise(k_pi, shape),
             flow_noise(k_cfm, shape), jax.random.uniform(k_t, batch.reward.shape), args)
@@ -572,6 +578,8 @@ def validate_args(args: Args) -> None:
     validate_shared_args(args, ("updates_per_step", "batch_size", "steps_per_chunk", "buffer_size", "recent_window",
                                 "policy_frequency", "flow_steps"))
     _need(args.learning_starts >= 0, f"--learning-starts must be >= 0, got {args.learning_starts!r}")
+    _need(args.compute_dtype in ("float32", "bfloat16"),
+          f"--compute-dtype must be 'float32' or 'bfloat16', got {args.compute_dtype!r}")
     _need(0.0 < args.target_update_rate <= 1.0,
           f"--target-update-rate must lie in (0, 1], got {args.target_update_rate!r}")
     _need(args.cfm_target in ("pretanh", "squashed"),

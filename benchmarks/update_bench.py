@@ -5,6 +5,7 @@ Times each script's own `update` (the function its training chunk calls) under a
 choose num_envs x updates_per_step x batch_size for a wall-clock budget (docs/BENCHMARKS.md).
 
     python benchmarks/update_bench.py --batch-sizes 1024 4096 16384
+    python benchmarks/update_bench.py --scripts flowrl --batch-sizes 4096 16384 --compute-dtypes float32 bfloat16
 """
 
 import argparse
@@ -108,6 +109,9 @@ def main():
     p.add_argument("--scan", type=int, default=64, help="updates per jitted call")
     p.add_argument("--repeats", type=int, default=3, help="timed calls after the compiling one")
     p.add_argument("--hidden", type=int, default=None, help="network width (default: each script's own)")
+    p.add_argument("--network", default=None, help='"simba" or "plain" (default: each script\'s own)')
+    p.add_argument("--compute-dtypes", nargs="+", default=["float32"], choices=["float32", "bfloat16"],
+                   help="each script's --compute-dtype: bfloat16 runs the update on bf16 copies of the parameters")
     p.add_argument("--precisions", nargs="+", default=["default"],
                    help='matmul precisions: "default", "bfloat16", "tensorfloat32", "float32" (jax.default_matmul_precision)')
     p.add_argument("--guard", nargs="+", type=int, default=[0], choices=[0, 1],
@@ -115,20 +119,22 @@ def main():
     p.add_argument("--out", default=None, help="append one JSON line per result to this file")
     a = p.parse_args()
     print(f"jax {jax.__version__}, {jax.devices()[0].device_kind}", flush=True)
-    overrides = {} if a.hidden is None else {"hidden": a.hidden}
+    overrides = {k: v for k, v in (("hidden", a.hidden), ("network", a.network)) if v is not None}
     results = []
     for name in a.scripts:
-        for b, precision, guard in [(b, p, g) for b in a.batch_sizes for p in a.precisions for g in a.guard]:
-            r = bench(name, b, a.scan, a.repeats, precision=precision, guard=bool(guard), **overrides)
+        for b, dtype, precision, guard in [(b, d, p, g) for b in a.batch_sizes for d in a.compute_dtypes
+                                           for p in a.precisions for g in a.guard]:
+            r = bench(name, b, a.scan, a.repeats, precision=precision, guard=bool(guard), compute_dtype=dtype,
+                      **overrides)
             results.append(r)
             print(json.dumps(r), flush=True)
             if a.out:
                 with open(a.out, "a") as f:
                     f.write(json.dumps({**r, "device": jax.devices()[0].device_kind, "jax": jax.__version__}) + "\n")
-    print(f"\n{'script':8} {'batch':>6} {'precision':>9} {'guard':>5} {'ms/update':>10} {'updates/s':>10} {'samples/s':>11} "
+    print(f"\n{'script':8} {'batch':>6} {'dtype':>8} {'precision':>9} {'guard':>5} {'ms/update':>10} {'updates/s':>10} {'samples/s':>11} "
           f"{'TFLOP/s':>8} {'compile s':>9}")
     for r in results:
-        print(f"{r['script']:8} {r['batch_size']:>6} {r['precision']:>9} {r['guard']!s:>5} {r['ms_per_update']:>10.3f} "
+        print(f"{r['script']:8} {r['batch_size']:>6} {r['compute_dtype']:>8} {r['precision']:>9} {r['guard']!s:>5} {r['ms_per_update']:>10.3f} "
               f"{r['updates_per_s']:>10.1f} {r['samples_per_s']:>11,} {r['tflop_per_s']:>8.2f} {r['compile_s']:>9.1f}")
 
 

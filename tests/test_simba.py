@@ -278,3 +278,30 @@ def test_rsnorm_apply_formula_and_clipping():
     np.testing.assert_allclose(y[2, 0], -5.0)  # (-39 - 1) / 2 = -20, clipped
     np.testing.assert_allclose(y[1, 1], 2.0)   # (-1 + 2) / 0.5, inside the clip
     np.testing.assert_allclose(simba.rsnorm_apply(state, x)[2, 2], -10.0)  # default clip 10
+
+
+# ---------------------------------------------------------------- bf16 copies (--compute-dtype bfloat16)
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_bfloat16_copies_compute_in_bf16_close_to_float32(kind):
+    """apply on simba.cast(params, bf16) runs its matmuls in bf16 and returns float32 within bf16's rounding of
+    the float32 network; gradients with respect to the copies follow the float32 gradients; casting float32 to
+    float32 changes nothing."""
+    p = simba.init(jax.random.key(0), IN, OUT, hidden=H, kind=kind)
+    low = simba.cast(p, jnp.bfloat16)
+    assert {leaf.dtype for leaf in jax.tree.leaves(low)} == {jnp.dtype(jnp.bfloat16)}
+    for a, b in zip(jax.tree.leaves(simba.cast(p, jnp.float32)), jax.tree.leaves(p), strict=True):
+        np.testing.assert_array_equal(a, b)
+    x = batch(1, scale=2.0)
+    y32, y16 = apply_jit(p, x), apply_jit(low, x)
+    assert y16.dtype == jnp.float32 and y16.shape == y32.shape
+    err = float(jnp.max(jnp.abs(y16 - y32)) / jnp.max(jnp.abs(y32)))
+    assert 1e-4 < err < 3e-2, err  # bf16 keeps 8 significant bits (2^-8 = 0.4 %), and it is not float32
+    dots = [e for e in jax.make_jaxpr(simba.apply)(low, x).jaxpr.eqns if e.primitive.name == "dot_general"]
+    assert dots and all(v.aval.dtype == jnp.bfloat16 for e in dots for v in e.invars)
+    loss = lambda q: jnp.sum(jnp.square(simba.apply(q, x)))  # noqa: E731
+    g32, g16 = jax.grad(loss)(p), jax.grad(loss)(low)
+    flat32 = np.concatenate([np.ravel(g) for g in jax.tree.leaves(g32)])
+    flat16 = np.concatenate([np.ravel(np.asarray(g, np.float32)) for g in jax.tree.leaves(g16)])
+    cosine = flat32 @ flat16 / np.linalg.norm(flat32) / np.linalg.norm(flat16)
+    assert cosine > 0.999, cosine

@@ -273,3 +273,45 @@ def test_params_guard_restores_the_chunk_start_learner(name):
 def _same(a, b):
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+@pytest.mark.parametrize("name", ["flowrl", "snqf", "sac"])
+def test_bfloat16_update_keeps_float32_state_and_follows_the_float32_update(name):
+    """--compute-dtype bfloat16: the update computes on bf16 copies, but parameters, targets and Adam's state stay
+    float32, and one update moves every network as the float32 update does, up to bf16's rounding."""
+    mod = importlib.import_module(name)
+    extra = {**SMALL, **EXTRA.get(name, {})}
+    rng = np.random.default_rng(0)
+    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    batch = mod.Batch(f32(rng.standard_normal((B, OBS))), f32(rng.uniform(-0.99, 0.99, (B, ACT))),
+                      f32(rng.standard_normal(B)), f32(rng.standard_normal((B, OBS))), f32(rng.integers(0, 2, B)))
+    out = {}
+    for dtype in ("float32", "bfloat16"):
+        args = mod.Args(**extra, compute_dtype=dtype)
+        mod.validate_args(args)
+        tx = optax.flatten(optax.adam(args.learning_rate))
+        params = mod.init_params(jax.random.PRNGKey(0), args, OBS, ACT)
+        learner = mod.Learner(params, {n: params[n] for n in mod.TARGET_NETWORKS},
+                              {n: tx.init(p) for n, p in params.items()})
+        upd = fast_jit(functools.partial(mod.update, args, tx))
+        learner = upd(learner, batch, jax.random.PRNGKey(11), jnp.bool_(True))[0]  # Adam's moments non-zero
+        new, metrics, policy_metrics = upd(learner, batch, jax.random.PRNGKey(7), jnp.bool_(True))
+        out[dtype] = learner, new, {**metrics, **policy_metrics}
+    (start32, new32, m32), (start16, new16, m16) = out["float32"], out["bfloat16"]
+    assert [x.dtype for x in jax.tree.leaves(new16)] == [x.dtype for x in jax.tree.leaves(new32)]
+    assert {x.dtype for x in jax.tree.leaves((new16.params, new16.target_params))} == {jnp.dtype(jnp.float32)}
+    for k in ("losses/qf_loss", "losses/qf_values", "losses/actor_loss"):
+        np.testing.assert_allclose(float(m16[k]), float(m32[k]), rtol=5e-2, atol=1e-2, err_msg=k)
+
+    def step(new, start, n):
+        return np.concatenate([np.ravel(a - b) for a, b in zip(jax.tree.leaves(new.params[n]),
+                                                               jax.tree.leaves(start.params[n]))])
+    for n in start32.params:
+        step32, step16 = step(new32, start32, n), step(new16, start16, n)
+        if step32.size == 1:  # SAC's log alpha: the same sign
+            assert np.sign(step16) == np.sign(step32), n
+            continue
+        cosine = step32 @ step16 / np.linalg.norm(step32) / np.linalg.norm(step16)
+        assert 0.99 < cosine < 1.0 - 1e-6, (n, cosine)  # the same step, but not computed in float32
+    with pytest.raises(ValueError, match="--compute-dtype"):
+        mod.validate_args(mod.Args(compute_dtype="float16"))
