@@ -35,7 +35,7 @@ class GuardState(NamedTuple):  # the fields of a RunnerState that nonfinite_guar
 
 
 def bench(name: str, batch_size: int, scan: int, repeats: int, rows: int = 65536, precision: str = "default",
-          guard: bool = False, **overrides) -> dict:
+          guard: bool = False, count_flops: bool = True, **overrides) -> dict:
     """Time `scan` updates per call; `precision` is jax.default_matmul_precision for every matmul of the update
     ("default": XLA's choice for float32 on the device; "bfloat16": bf16 operands, float32 parameters and
     optimiser state). With `guard`, every update goes through the script's nonfinite_guard as in its training
@@ -87,7 +87,7 @@ def bench(name: str, batch_size: int, scan: int, repeats: int, rows: int = 65536
         compiled = run.lower(learner, k_run).compile()
         compile_s = time.time() - t0
         pf = args.policy_frequency  # mean FLOPs per update over one cycle of the delayed policy update
-        flops = (flops_of_one(True) + (pf - 1) * flops_of_one(False)) / pf
+        flops = (flops_of_one(True) + (pf - 1) * flops_of_one(False)) / pf if count_flops else float("nan")
         learner, loss = compiled(learner, k_run)
         loss.block_until_ready()
         t0 = time.time()
@@ -98,7 +98,8 @@ def bench(name: str, batch_size: int, scan: int, repeats: int, rows: int = 65536
     return {"script": name, "batch_size": batch_size, "precision": precision, "guard": guard, **overrides,
             "compile_s": round(compile_s, 1), "ms_per_update": round(1e3 * seconds, 3),
             "updates_per_s": round(1.0 / seconds, 1), "samples_per_s": round(batch_size / seconds),
-            "gflop_per_update": round(flops / 1e9, 3), "tflop_per_s": round(flops / seconds / 1e12, 2),
+            "gflop_per_update": round(flops / 1e9, 3) if count_flops else None,
+            "tflop_per_s": round(flops / seconds / 1e12, 2) if count_flops else None,
             "finite": bool(jnp.all(jnp.isfinite(loss)))}
 
 
@@ -116,6 +117,8 @@ def main():
                    help='matmul precisions: "default", "bfloat16", "tensorfloat32", "float32" (jax.default_matmul_precision)')
     p.add_argument("--guard", nargs="+", type=int, default=[0], choices=[0, 1],
                    help="1: time each update with the script's per-update nonfinite_guard, as its chunk runs it")
+    p.add_argument("--no-flops", action="store_true",
+                   help="skip XLA's FLOP count (two more compiles per configuration: about half its time on a GPU)")
     p.add_argument("--out", default=None, help="append one JSON line per result to this file")
     a = p.parse_args()
     print(f"jax {jax.__version__}, {jax.devices()[0].device_kind}", flush=True)
@@ -125,6 +128,7 @@ def main():
         for b, dtype, precision, guard in [(b, d, p, g) for b in a.batch_sizes for d in a.compute_dtypes
                                            for p in a.precisions for g in a.guard]:
             r = bench(name, b, a.scan, a.repeats, precision=precision, guard=bool(guard), compute_dtype=dtype,
+                      count_flops=not a.no_flops,
                       **overrides)
             results.append(r)
             print(json.dumps(r), flush=True)
@@ -135,7 +139,7 @@ def main():
           f"{'TFLOP/s':>8} {'compile s':>9}")
     for r in results:
         print(f"{r['script']:8} {r['batch_size']:>6} {r['compute_dtype']:>8} {r['precision']:>9} {r['guard']!s:>5} {r['ms_per_update']:>10.3f} "
-              f"{r['updates_per_s']:>10.1f} {r['samples_per_s']:>11,} {r['tflop_per_s']:>8.2f} {r['compile_s']:>9.1f}")
+              f"{r['updates_per_s']:>10.1f} {r['samples_per_s']:>11,} {r['tflop_per_s'] if r['tflop_per_s'] is not None else float('nan'):>8.2f} {r['compile_s']:>9.1f}")
 
 
 if __name__ == "__main__":
