@@ -87,7 +87,7 @@ def bench(name: str, batch_size: int, scan: int, repeats: int, rows: int = 65536
         compiled = run.lower(learner, k_run).compile()
         compile_s = time.time() - t0
         pf = args.policy_frequency  # mean FLOPs per update over one cycle of the delayed policy update
-        flops = (flops_of_one(True) + (pf - 1) * flops_of_one(False)) / pf if count_flops else float("nan")
+        flops = (flops_of_one(True) + (pf - 1) * flops_of_one(False)) / pf if count_flops else None
         learner, loss = compiled(learner, k_run)
         loss.block_until_ready()
         t0 = time.time()
@@ -98,8 +98,8 @@ def bench(name: str, batch_size: int, scan: int, repeats: int, rows: int = 65536
     return {"script": name, "batch_size": batch_size, "precision": precision, "guard": guard, **overrides,
             "compile_s": round(compile_s, 1), "ms_per_update": round(1e3 * seconds, 3),
             "updates_per_s": round(1.0 / seconds, 1), "samples_per_s": round(batch_size / seconds),
-            "gflop_per_update": round(flops / 1e9, 3) if count_flops else None,
-            "tflop_per_s": round(flops / seconds / 1e12, 2) if count_flops else None,
+            "gflop_per_update": None if flops is None else round(flops / 1e9, 3),
+            "tflop_per_s": None if flops is None else round(flops / seconds / 1e12, 2),
             "finite": bool(jnp.all(jnp.isfinite(loss)))}
 
 
@@ -128,18 +128,19 @@ def main():
         for b, dtype, precision, guard in [(b, d, p, g) for b in a.batch_sizes for d in a.compute_dtypes
                                            for p in a.precisions for g in a.guard]:
             r = bench(name, b, a.scan, a.repeats, precision=precision, guard=bool(guard), compute_dtype=dtype,
-                      count_flops=not a.no_flops,
-                      **overrides)
+                      count_flops=not a.no_flops, **overrides)
             results.append(r)
             print(json.dumps(r), flush=True)
             if a.out:
                 with open(a.out, "a") as f:
                     f.write(json.dumps({**r, "device": jax.devices()[0].device_kind, "jax": jax.__version__}) + "\n")
-    print(f"\n{'script':8} {'batch':>6} {'dtype':>8} {'precision':>9} {'guard':>5} {'ms/update':>10} {'updates/s':>10} {'samples/s':>11} "
-          f"{'TFLOP/s':>8} {'compile s':>9}")
+    print(f"\n{'script':8} {'batch':>6} {'dtype':>8} {'precision':>9} {'guard':>5} {'ms/update':>10} {'updates/s':>10} "
+          f"{'samples/s':>11} {'TFLOP/s':>8} {'compile s':>9}")
     for r in results:
-        print(f"{r['script']:8} {r['batch_size']:>6} {r['compute_dtype']:>8} {r['precision']:>9} {r['guard']!s:>5} {r['ms_per_update']:>10.3f} "
-              f"{r['updates_per_s']:>10.1f} {r['samples_per_s']:>11,} {r['tflop_per_s'] if r['tflop_per_s'] is not None else float('nan'):>8.2f} {r['compile_s']:>9.1f}")
+        tflops = "-" if r["tflop_per_s"] is None else f"{r['tflop_per_s']:.2f}"
+        print(f"{r['script']:8} {r['batch_size']:>6} {r['compute_dtype']:>8} {r['precision']:>9} {r['guard']!s:>5} "
+              f"{r['ms_per_update']:>10.3f} {r['updates_per_s']:>10.1f} {r['samples_per_s']:>11,} {tflops:>8} "
+              f"{r['compile_s']:>9.1f}")
 
 
 if __name__ == "__main__":

@@ -579,7 +579,7 @@ def test_g1_smoke_run_checkpoint_and_resume(tmp_path, monkeypatch, capsys):
 
     resumed = cli_args(sac, SMOKE + ["--total-timesteps", "80", "--resume", str(run_dirs[0] / "checkpoint.npz")])
     assert sac.run(resumed, env, eval_env, fns=fns) == 0
-    assert "resumed" in capsys.readouterr().out
+    assert "resumed" in (out := capsys.readouterr().out) and "at global step 48" in out
     assert sorted((tmp_path / "runs").iterdir()) == run_dirs  # same run dirs, appended
     for d in run_dirs:
         rows = _read_csv(d / "metrics.csv")

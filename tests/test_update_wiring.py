@@ -110,19 +110,27 @@ def manual(name, mod, args, tx, batch, learner, key):
     return out
 
 
+def fixed_batch(mod):
+    """The fixed minibatch of B transitions every test here updates on."""
+    rng = np.random.default_rng(0)
+    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    return mod.Batch(f32(rng.standard_normal((B, OBS))), f32(rng.uniform(-0.99, 0.99, (B, ACT))),
+                     f32(rng.standard_normal(B)), f32(rng.standard_normal((B, OBS))), f32(rng.integers(0, 2, B)))
+
+
+def fresh_learner(mod, tx, params):
+    """A Learner as the scripts' init builds it: targets equal to their networks, Adam's state fresh."""
+    return mod.Learner(params, {n: params[n] for n in mod.TARGET_NETWORKS}, {n: tx.init(p) for n, p in params.items()})
+
+
 @functools.cache
 def setup(name):
     mod = importlib.import_module(name)
     args = mod.Args(**SMALL, **EXTRA[name])
     tx = optax.flatten(optax.adam(args.learning_rate))
-    rng = np.random.default_rng(0)
-    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
-    batch = mod.Batch(f32(rng.standard_normal((B, OBS))), f32(rng.uniform(-0.99, 0.99, (B, ACT))),
-                      f32(rng.standard_normal(B)), f32(rng.standard_normal((B, OBS))), f32(rng.integers(0, 2, B)))
+    batch = fixed_batch(mod)
     init = fast_jit(lambda k: mod.init_params(k, args, OBS, ACT))
-    params = init(jax.random.PRNGKey(0))
-    learner = mod.Learner(params, {n: params[n] for n in mod.TARGET_NETWORKS},
-                          {n: tx.init(p) for n, p in params.items()})
+    learner = fresh_learner(mod, tx, init(jax.random.PRNGKey(0)))
     upd = fast_jit(functools.partial(mod.update, args, tx))
     # One update first, so that Adam's moments are non-zero (its first step is sign(g) lr, which would hide a
     # wrong gradient behind the right sign); then targets, and for FlowRL Q_beta*, that differ from their
@@ -281,18 +289,13 @@ def test_bfloat16_update_keeps_float32_state_and_follows_the_float32_update(name
     float32, and one update moves every network as the float32 update does, up to bf16's rounding."""
     mod = importlib.import_module(name)
     extra = {**SMALL, **EXTRA.get(name, {})}
-    rng = np.random.default_rng(0)
-    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
-    batch = mod.Batch(f32(rng.standard_normal((B, OBS))), f32(rng.uniform(-0.99, 0.99, (B, ACT))),
-                      f32(rng.standard_normal(B)), f32(rng.standard_normal((B, OBS))), f32(rng.integers(0, 2, B)))
+    batch = fixed_batch(mod)
     out = {}
     for dtype in ("float32", "bfloat16"):
         args = mod.Args(**extra, compute_dtype=dtype)
         mod.validate_args(args)
         tx = optax.flatten(optax.adam(args.learning_rate))
-        params = mod.init_params(jax.random.PRNGKey(0), args, OBS, ACT)
-        learner = mod.Learner(params, {n: params[n] for n in mod.TARGET_NETWORKS},
-                              {n: tx.init(p) for n, p in params.items()})
+        learner = fresh_learner(mod, tx, mod.init_params(jax.random.PRNGKey(0), args, OBS, ACT))
         upd = fast_jit(functools.partial(mod.update, args, tx))
         learner = upd(learner, batch, jax.random.PRNGKey(11), jnp.bool_(True))[0]  # Adam's moments non-zero
         new, metrics, policy_metrics = upd(learner, batch, jax.random.PRNGKey(7), jnp.bool_(True))
