@@ -51,6 +51,7 @@ EPISODE_LENGTH = 1000
 SUCCESS_RETURN = 650.0
 FRAME_SKIP = 10
 TERMINATION_HEIGHT = 0.58
+TERMINATION_CAUSES = ("fell", "dropped")  # info keys: the pelvis, the tool below TERMINATION_HEIGHT
 RESET_NOISE = 0.01
 MODEL_PATH = Path(__file__).resolve().parent / "assets" / "g1_window.xml"
 
@@ -204,9 +205,10 @@ def compute_reward(ids: TaskIds, geom_size, data, head_pos0):
     return reward, terms
 
 
-def is_terminated(ids: TaskIds, data):
-    """HumanoidBench's window termination: the pelvis or the tool dropped below 0.58 m."""
-    return (data.qpos[2] < TERMINATION_HEIGHT) | (data.xpos[ids.tool, 2] < TERMINATION_HEIGHT)
+def termination_causes(ids: TaskIds, data):
+    """(fell, dropped): the pelvis, and the tool, below 0.58 m; HumanoidBench's window task terminates on either."""
+    return data.qpos[2] < TERMINATION_HEIGHT, data.xpos[ids.tool, 2] < TERMINATION_HEIGHT
+
 
 
 # ----------------------------------------------------------------------------------------------
@@ -303,7 +305,8 @@ class EnvState(NamedTuple):
     just ended (valid where terminated or truncated), 'success' (1.0 where it ended with return >= 650),
     'nonfinite' (1.0 where a non-finite action or physics state forced a termination and reset),
     'overflow' (1.0 where Warp's contact or constraint buffer was full: contacts may have been
-    dropped) and 'terms', a dict of the reward's terms."""
+    dropped), 'fell' and 'dropped' (1.0 where the transition terminated with the pelvis, or the tool, below
+    0.58 m; both can hold, neither where it was non-finite) and 'terms', a dict of the reward's terms."""
 
 
 class G1WindowEnv:
@@ -363,11 +366,12 @@ class G1WindowEnv:
         return data, jnp.concatenate([qpos, qvel]), head_pos0
 
     def _info(self, episode_return=0.0, episode_length=0.0, success=0.0, nonfinite=0.0,
-              overflow=0.0, terms=None):
+              overflow=0.0, fell=0.0, dropped=0.0, terms=None):
         f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
         terms = terms or {k: 0.0 for k in REWARD_TERMS}
         return dict(episode_return=f(episode_return), episode_length=f(episode_length), success=f(success),
-                    nonfinite=f(nonfinite), overflow=f(overflow), terms={k: f(v) for k, v in terms.items()})
+                    nonfinite=f(nonfinite), overflow=f(overflow), fell=f(fell), dropped=f(dropped),
+                    terms={k: f(v) for k, v in terms.items()})
 
     def _overflow(self, data):
         if self.impl != "warp":
@@ -402,7 +406,9 @@ class G1WindowEnv:
         reward = jnp.where(nonfinite, 0.0, reward)
         terms = {k: jnp.where(nonfinite, 0.0, v) for k, v in terms.items()}
         obs = jnp.where(nonfinite, 0.0, obs)  # never hand a NaN to a replay buffer
-        terminated = is_terminated(self.ids, data) | nonfinite
+        fell, dropped = termination_causes(self.ids, data)
+        fell, dropped = fell & ~nonfinite, dropped & ~nonfinite
+        terminated = fell | dropped | nonfinite
         t = state.t + 1
         truncated = (t >= EPISODE_LENGTH) & ~terminated
         done = terminated | truncated
@@ -411,7 +417,7 @@ class G1WindowEnv:
         key, sub = jax.random.split(state.key)
         reset_data, reset_obs, reset_head = self._initial(sub)
         info = self._info(episode_return, t, done & (episode_return >= SUCCESS_RETURN), nonfinite,
-                          self._overflow(data), terms)
+                          self._overflow(data), fell, dropped, terms)
         return EnvState(
             data=data.where(done, reset_data),
             obs=jnp.where(done, reset_obs, obs),

@@ -89,7 +89,7 @@ import optax
 import tyro
 
 import simba
-from g1_window_env import SUCCESS_RETURN, split_shared, vmap_mapped
+from g1_window_env import SUCCESS_RETURN, TERMINATION_CAUSES, split_shared, vmap_mapped
 
 
 @dataclass
@@ -698,13 +698,14 @@ def seed_by_seed(init_fn: Callable) -> Callable:
 
 def episode_stats(env_state) -> dict:
     """Sums over the training envs of one batched env step: returns and lengths of the episodes that ended,
-    their number, and the mean of every reward term."""
+    their number, how many of them ended by each termination cause, and the mean of every reward term."""
     info = env_state.info
     done = (env_state.terminated + env_state.truncated) > 0
     return {
         "return_sum": jnp.sum(jnp.where(done, info["episode_return"], 0.0)),
         "length_sum": jnp.sum(jnp.where(done, info["episode_length"], 0.0)),
         "episodes": jnp.sum(done),
+        **{f"{cause}_sum": jnp.sum(done & (info[cause] > 0)) for cause in TERMINATION_CAUSES},
         **{f"reward_terms/{k}": jnp.mean(v) for k, v in info["terms"].items()},
     }
 
@@ -720,6 +721,8 @@ def chunk_metrics(state, stats: dict, nonfinite: jax.Array) -> dict:
         "charts/episodic_return": jnp.sum(stats.pop("return_sum")) / per_episode,
         "charts/episodic_length": jnp.sum(stats.pop("length_sum")) / per_episode,
         "charts/episodes": episodes.astype(jnp.float32),
+        **{f"charts/{cause}_fraction": jnp.sum(stats.pop(f"{cause}_sum")) / per_episode
+           for cause in TERMINATION_CAUSES},
         **{f"charts/{name}": getattr(state, name).astype(jnp.float32) for name in counters},
         "charts/rejected_updates": jnp.sum(nonfinite).astype(jnp.float32),
         **{k: jnp.mean(v) for k, v in stats.items()},

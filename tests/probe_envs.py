@@ -109,7 +109,7 @@ class ProbeEnv:
         obs = observation(probe, 0, sub)
         zero = jnp.zeros(())
         info = {"episode_return": zero, "episode_length": zero, "success": zero, "nonfinite": zero,
-                "terms": {"probe": zero}}
+                "fell": zero, "dropped": zero, "terms": {"probe": zero}}
         return EnvState(data=ProbeData(probe), obs=obs, final_obs=obs, reward=zero, terminated=zero, truncated=zero,
                         t=jnp.zeros((), jnp.int32), episode_return=zero, key=key, task=probe, info=info)
 
@@ -132,7 +132,8 @@ class ProbeEnv:
         obs = jnp.where(done, observation(probe, 0, k_reset), final_obs)
         episode_return = state.episode_return + reward
         info = {"episode_return": episode_return, "episode_length": t1.astype(jnp.float32), "success": jnp.zeros(()),
-                "nonfinite": nonfinite.astype(jnp.float32), "terms": {"probe": reward}}
+                "nonfinite": nonfinite.astype(jnp.float32), "fell": jnp.zeros(()), "dropped": jnp.zeros(()),
+                "terms": {"probe": reward}}
         return EnvState(data=state.data, obs=obs, final_obs=final_obs, reward=reward,
                         terminated=terminated.astype(jnp.float32), truncated=truncated.astype(jnp.float32),
                         t=jnp.where(done, 0, t1), episode_return=jnp.where(done, 0.0, episode_return), key=key,
@@ -177,7 +178,7 @@ class EpisodesEnv:
         obs, task = self._episode(k_episode, jax.random.uniform(k_id))
         zero = jnp.zeros(())
         info = {"episode_return": zero, "episode_length": zero, "success": zero, "nonfinite": zero,
-                "terms": {"probe": zero}}
+                "fell": zero, "dropped": zero, "terms": {"probe": zero}}
         return EnvState(data=EvalData(jnp.zeros((), jnp.int32)), obs=obs, final_obs=obs, reward=zero, terminated=zero,
                         truncated=zero, t=jnp.zeros((), jnp.int32), episode_return=zero, key=key, task=task, info=info)
 
@@ -194,7 +195,8 @@ class EpisodesEnv:
         next_obs = jax.random.uniform(jax.random.fold_in(k_episode, 1), (OBS_SIZE,), minval=-1.0, maxval=1.0)
         episode_return = state.episode_return + reward
         info = {"episode_return": episode_return, "episode_length": t1.astype(jnp.float32),
-                "success": success.astype(jnp.float32), "nonfinite": jnp.zeros(()), "terms": {"probe": reward}}
+                "success": success.astype(jnp.float32), "nonfinite": jnp.zeros(()), "fell": jnp.zeros(()),
+                "dropped": jnp.zeros(()), "terms": {"probe": reward}}
         return EnvState(data=EvalData(state.data.steps + 1), obs=jnp.where(done, new_obs, next_obs), final_obs=next_obs,
                         reward=reward, terminated=done.astype(jnp.float32), truncated=jnp.zeros(()),
                         t=jnp.where(done, 0, t1), episode_return=jnp.where(done, 0.0, episode_return), key=key,

@@ -266,8 +266,9 @@ def test_mjx_matches_c_mujoco(sim):
     """60 env steps (600 MuJoCo steps) of fixed random actions, across auto-resets, MJX vs C MuJoCo
     on the same compiled model (reference solver settings, hand-tool contacts masked: see `sim`).
 
-    MJX runs in float32, C MuJoCo in float64. Episodes last ~13 steps: nobody holds the tool,
-    which drops below 0.58 m. Over every transition, the terminal ones included, the two agree
+    MJX runs in float32, C MuJoCo in float64. Episodes last ~13 steps: under random torques the
+    robot falls or lets the tool drop below 0.58 m (both happen; the causes must agree too). Over
+    every transition, the terminal ones included, the two agree
     within 2e-3 in qpos, 0.1 in qvel (m/s, rad/s; the largest errors are in the light finger
     joints, which move at tens of rad/s under random torques) and 1e-4 in reward, and terminate on
     the same step. Measured on jax 0.10.2 CPU: 6.3e-4, 5.5e-2 and 6e-6.
@@ -280,7 +281,7 @@ def test_mjx_matches_c_mujoco(sim):
     np.testing.assert_allclose(np.asarray(state.task), np.stack(head0), atol=1e-5)
     lo, hi = m.actuator_ctrlrange.T
     err = dict(qpos=0.0, qvel=0.0, reward=0.0)
-    dones = 0
+    dones, causes = 0, np.zeros(2, int)
     for t in range(60):
         action = rng.uniform(-1, 1, (B, m.nu)).astype(np.float32)
         state = sim.step(state, jnp.asarray(action))
@@ -291,8 +292,12 @@ def test_mjx_matches_c_mujoco(sim):
                 mujoco.mj_step(m, d)
             final = np.asarray(state.final_obs[i])
             r_err = abs(float(state.reward[i]) - numpy_reward(m, d, head0[i])["per_timestep_reward"])
-            c_term = d.qpos[2] < 0.58 or d.body("window_wiping_tool").xpos[2] < 0.58
+            c_fell, c_dropped = d.qpos[2] < 0.58, d.body("window_wiping_tool").xpos[2] < 0.58
+            c_term = c_fell or c_dropped
             assert bool(state.terminated[i]) == c_term, f"env {i} step {t}: termination differs"
+            assert (bool(state.info["fell"][i]), bool(state.info["dropped"][i])) == (c_fell, c_dropped), \
+                f"env {i} step {t}: termination cause differs"
+            causes += np.array([c_fell, c_dropped])
             err["qpos"] = max(err["qpos"], np.abs(final[:55] - d.qpos).max())
             err["qvel"] = max(err["qvel"], np.abs(final[55:] - d.qvel).max())
             err["reward"] = max(err["reward"], r_err)
@@ -300,8 +305,8 @@ def test_mjx_matches_c_mujoco(sim):
                 dones += 1
                 c[i] = _c_reset(m, np.asarray(state.obs[i, :55], np.float64))
                 head0[i] = c[i].site("head").xpos.copy()
-    print("MJX vs C max errors:", err, "episodes ended:", dones)
-    assert dones >= 6, dones
+    print("MJX vs C max errors:", err, "episodes ended:", dones, "(fell, dropped):", causes)
+    assert dones >= 6 and min(causes) >= 3, (dones, causes)  # measured: 10 episodes, (6, 4)
     assert err["qpos"] < 2e-3 and err["qvel"] < 0.1 and err["reward"] < 1e-4, err
 
 
@@ -344,11 +349,14 @@ def test_termination_rules(sim):
     state = sim.reset(jax.random.split(jax.random.PRNGKey(2), B))
     nxt = sim.step(state, jnp.zeros((B, E.ACTION_SIZE)))
     assert np.all(np.asarray(nxt.terminated) == 0), "a fresh reset must not terminate at once"
+    assert not np.any(np.asarray(nxt.info["fell"])) and not np.any(np.asarray(nxt.info["dropped"]))
     low_pelvis = _with_qpos(state, 0, 2, 0.3)                          # env 0: pelvis at 0.3 m
     low_tool = _with_qpos(low_pelvis, 1, tool_qpos_adr(m) + 2, 0.4)    # env 1: tool at 0.4 m
     nxt = sim.step(low_tool, jnp.zeros((B, E.ACTION_SIZE)))
     np.testing.assert_array_equal(np.asarray(nxt.terminated), [1.0, 1.0])
     np.testing.assert_array_equal(np.asarray(nxt.truncated), [0.0, 0.0])
+    np.testing.assert_array_equal(np.asarray(nxt.info["fell"]), [1.0, 0.0])     # the cause of each termination
+    np.testing.assert_array_equal(np.asarray(nxt.info["dropped"]), [0.0, 1.0])
     assert float(nxt.final_obs[0, 2]) < 0.58 and float(nxt.obs[0, 2]) > 0.7, "final obs kept, then reset"
     assert float(nxt.final_obs[1, tool_qpos_adr(m) + 2]) < 0.58 and float(nxt.final_obs[1, 2]) > 0.58
 
@@ -374,6 +382,7 @@ def test_nonfinite_action_and_state_are_terminated_and_reset(sim):
     nxt = sim.step(state, action)
     np.testing.assert_array_equal(np.asarray(nxt.info["nonfinite"]), [1.0, 1.0])
     np.testing.assert_array_equal(np.asarray(nxt.terminated), [1.0, 1.0])
+    np.testing.assert_array_equal(np.asarray(nxt.info["fell"]) + np.asarray(nxt.info["dropped"]), [0.0, 0.0])
     np.testing.assert_array_equal(np.asarray(nxt.reward), [0.0, 0.0])
     for leaf in jax.tree.leaves((nxt.obs, nxt.final_obs, nxt.reward, nxt.data.qpos, nxt.data.qvel, nxt.info)):
         assert np.all(np.isfinite(np.asarray(leaf)))

@@ -81,6 +81,8 @@ class ToyBandit:
             "episode_length": zero,
             "success": zero,
             "nonfinite": zero,
+            "fell": zero,
+            "dropped": zero,
             "terms": {"distance": zero},
         }
         return EnvState(
@@ -97,9 +99,10 @@ class ToyBandit:
         key, sub = jax.random.split(state.key)
         next_obs = jax.random.uniform(sub, (self.observation_size,), minval=-1.0, maxval=1.0)
         t = state.t + 1
-        terminated = nonfinite
+        fell = jnp.zeros((), bool)  # the toy's stand-in for a termination cause: action[0] above terminate_above
         if self.terminate_above is not None:
-            terminated = terminated | (action[0] > self.terminate_above)
+            fell = (action[0] > self.terminate_above) & ~nonfinite
+        terminated = nonfinite | fell
         truncated = (t >= self.episode_length) & ~terminated
         done = terminated | truncated
         episode_return = state.episode_return + reward
@@ -110,6 +113,8 @@ class ToyBandit:
             "episode_length": t.astype(jnp.float32),
             "success": jnp.zeros(()),
             "nonfinite": nonfinite.astype(jnp.float32),
+            "fell": fell.astype(jnp.float32),
+            "dropped": jnp.zeros(()),
             "terms": {"distance": distance},
         }
         return EnvState(
