@@ -16,8 +16,8 @@ sys.path.insert(0, str(ROOT / "tools"))
 import plot  # noqa: E402
 
 TERMS = ["hand_tool_proximity_reward", "moving_wipe_reward", "stand_reward", "window_contact_reward"]
-METRICS = sorted(["charts/episodic_return", "charts/episodic_length", "charts/SPS", "losses/qf_loss",
-                  "weights/ess"] + [f"reward_terms/{t}" for t in TERMS])
+METRICS = sorted(["charts/episodic_return", "charts/episodic_length", "charts/SPS", "charts/fell_fraction",
+                  "charts/dropped_fraction", "losses/qf_loss", "weights/ess"] + [f"reward_terms/{t}" for t in TERMS])
 EVAL = ["eval/episodic_return", "eval/episodic_length", "eval/success_rate"]
 HEADER = ["global_step", "wall_time"] + METRICS + EVAL
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -39,6 +39,7 @@ def write_run(root, name, steps, slope=1.0, eval_every=4, t0=1765500000.0, heade
             evaluated = i % eval_every == eval_every - 1 or s == steps[-1]
             vals = {"charts/episodic_return": slope * s / 1000 if i % 2 == 0 else math.nan,
                     "charts/episodic_length": 100.0, "charts/SPS": math.nan if i == 0 else 5000.0,
+                    "charts/fell_fraction": 0.25, "charts/dropped_fraction": 0.75,
                     "losses/qf_loss": 0.5, "weights/ess": 0.9, **{f"reward_terms/{t}": 0.1 * k for k, t in
                                                                   enumerate(TERMS)}}
             ev = [slope * s / 100, 1000.0, 0.0] if evaluated else [math.nan] * 3
@@ -130,7 +131,8 @@ def test_cli_pngs_and_downsample(tmp_path):
     write_run(runs, "sac__1__1765500100", steps[:20], slope=2.0)
     out = tmp_path / "plots"
     assert plot.main([str(runs), "--out", str(out), "--reference", "--num-points", "50"]) == 0
-    names = ["eval_return", "eval_return_wallclock", "eval_length", "success_rate", "reward_terms", "train_return"]
+    names = ["eval_return", "eval_return_wallclock", "eval_length", "success_rate", "reward_terms", "train_return",
+             "train_length", "fell_fraction", "dropped_fraction"]
     for name in names:
         data = (out / f"{name}.png").read_bytes()
         assert data[:8] == PNG and len(data) > 1000, name

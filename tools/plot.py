@@ -18,6 +18,9 @@ Plot: runs are grouped by exp_name (the run name's part before the first "__"). 
     success_rate.png           eval/success_rate vs env steps
     reward_terms.png           one panel per reward_terms/* column (training) vs env steps
     train_return.png           charts/episodic_return (training) vs env steps
+    train_length.png           charts/episodic_length (training) vs env steps
+    fell_fraction.png          charts/fell_fraction: training episodes that ended by the pelvis falling
+    dropped_fraction.png       charts/dropped_fraction: training episodes that ended by the tool dropping
 Each curve is the mean over the group's seeds; the shaded band is the min-max over seeds. Seeds log
 at different steps (and blank cells mean "no value this row"), so each seed's non-blank points are
 linearly interpolated onto a common grid of --num-points points spanning only the overlap of the
@@ -60,7 +63,11 @@ FIGURES = [  # file name, column, x axis, title
     ("eval_length", "eval/episodic_length", "step", "evaluation episode length"),
     ("success_rate", "eval/success_rate", "step", "evaluation success rate"),
     ("train_return", "charts/episodic_return", "step", "training episodic return"),
+    ("train_length", "charts/episodic_length", "step", "training episode length"),
+    ("fell_fraction", "charts/fell_fraction", "step", "training episodes that ended with the pelvis below 0.58 m"),
+    ("dropped_fraction", "charts/dropped_fraction", "step", "training episodes that ended with the tool below 0.58 m"),
 ]
+FRACTIONS = ("eval/success_rate", "charts/fell_fraction", "charts/dropped_fraction")  # plotted on [0, 1]
 # The source study's g1-window-v0 returns (docs/TASK.md): label, value or (low, high).
 REFERENCE = [
     ("PPO ~20 at 20M", 20.0),
@@ -336,7 +343,7 @@ def plot(groups, out, num_points=200, reference=False, log_x=False):
     for fname, column, axis, title in FIGURES:
         fig, ax = plt.subplots(figsize=(7, 4.5))
         if _curves(ax, groups, column, axis, colors, num_points):
-            if column == "eval/success_rate":
+            if column in FRACTIONS:
                 ax.set_ylim(-0.03, 1.03)
             if reference and column.endswith("episodic_return"):
                 _reference(ax)
