@@ -199,6 +199,11 @@ class Args:
     """also log to Weights & Biases (pip install wandb; project --wandb-project-name), one W&B run per seed"""
     wandb_project_name: str = "flowrl-g1"
     """the Weights & Biases project of --track"""
+    compile_cache: str = dataclasses.field(
+        default_factory=lambda: os.environ.get("JAX_COMPILATION_CACHE_DIR", "~/.cache/flowrl-g1/jax"))
+    """directory of JAX's persistent compilation cache, shared by the four scripts: a later run with the same
+    shapes, versions and device loads its compiled programs from there instead of compiling them again (default:
+    $JAX_COMPILATION_CACHE_DIR where set, else ~/.cache/flowrl-g1/jax; "": no cache)"""
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -603,7 +608,8 @@ EVAL_KEYS = ("eval/episodic_return", "eval/episodic_length", "eval/success_rate"
 
 # Fields a resumed run may change; every other field must match the checkpoint's.
 RESUMABLE_CHANGES = ("num_devices", "total_timesteps", "eval_every", "checkpoint_every",
-                     "time_limit", "save_buffer", "resume", "tensorboard", "track", "wandb_project_name")
+                     "time_limit", "save_buffer", "resume", "tensorboard", "track", "wandb_project_name",
+                     "compile_cache")
 # A configuration that runs in minutes on a 2-core CPU (docs/BENCHMARKS.md 7); printed at start on a CPU.
 CPU_DEMO = ("--num-envs 16 --updates-per-step 2 --batch-size 256 --steps-per-chunk 50 --hidden 64 --total-timesteps 30000 "
             "--eval-every 10000")
@@ -1294,6 +1300,13 @@ def over_seeds(f):
     return g
 
 
+def use_compile_cache(path: str) -> None:
+    """Store every program that takes XLA over a second (JAX's default threshold) to compile in `path`, and load it
+    from there in later runs; nothing if path is "". Called before the env is built, since its programs count too."""
+    if path:
+        jax.config.update("jax_compilation_cache_dir", os.path.expanduser(path))
+
+
 def run(args: Args, env, eval_env=None, fns: TrainFns | None = None, started: float | None = None) -> int:
     """Train args.num_seeds seeds; returns the process exit code (1 after a non-finite update). charts/SPS
     counts env steps per second of chunk time only (no evaluation or checkpoints), from the second chunk on.
@@ -1447,6 +1460,7 @@ if __name__ == "__main__":
             check_checkpoints(args.resume, args)
     except ValueError as e:
         sys.exit(f"{os.path.basename(__file__)}: {e}")
+    use_compile_cache(args.compile_cache)
     from g1_window_env import EnvConfig, G1WindowEnv
 
     seeds_per_device = max(1, args.num_seeds // num_devices(args))

@@ -14,7 +14,8 @@ sys.path.insert(0, str(ROOT))
 
 RUN_FIELDS = {"exp_name", "seed", "num_seeds", "num_devices", "impl", "total_timesteps", "steps_per_chunk",
               "iterations_per_chunk", "num_eval_envs", "eval_every", "eval_max_steps", "eval_deterministic",
-              "checkpoint_every", "save_buffer", "time_limit", "resume", "tensorboard", "track", "wandb_project_name"}
+              "checkpoint_every", "save_buffer", "time_limit", "resume", "tensorboard", "track", "wandb_project_name",
+              "compile_cache"}
 # Defined above the fence, in this order, in every script (the skeleton).
 SKELETON = ["Args", "init_params", "Batch", "Learner", "update", "RunnerState", "TrainFns", "make_train"]
 # Defined below it: the infrastructure a learner may skip.
