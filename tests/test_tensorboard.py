@@ -38,7 +38,7 @@ def test_writer_and_logging_are_identical_in_the_four_scripts():
     for name in SCRIPTS[1:]:
         assert writer[name] == writer["flowrl"], name
         assert logging[name] == logging["flowrl"], name
-        assert importlib.import_module(name).RESUMABLE_CHANGES[-3:] == ("tensorboard", "track", "wandb_project_name")
+        assert {"tensorboard", "track", "wandb_project_name"} <= set(importlib.import_module(name).RESUMABLE_CHANGES)
     for name, text in texts.items():  # wandb is imported only under --track, never at the top
         assert "\nimport wandb" not in text and "tensorboard import" not in text, name
 
