@@ -210,7 +210,6 @@ def termination_causes(ids: TaskIds, data):
     return data.qpos[2] < TERMINATION_HEIGHT, data.xpos[ids.tool, 2] < TERMINATION_HEIGHT
 
 
-
 # ----------------------------------------------------------------------------------------------
 # Environment
 # ----------------------------------------------------------------------------------------------
