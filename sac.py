@@ -82,9 +82,10 @@ from g1_window_env import SUCCESS_RETURN, TERMINATION_CAUSES, split_shared, vmap
 @dataclass
 class Args:
     network: str = "simba"
-    """network family: "simba" (residual SimBa blocks, docs/ALGORITHMS.md 3) or "plain" (the original FlowRL MLPs)"""
+    """network family: "simba" (residual SimBa blocks, docs/ALGORITHMS.md 3), "plain" (the original FlowRL MLPs)
+    or "mlp" (two ReLU hidden layers, no layer norm: the reference JAX code's)"""
     hidden: int = 512
-    """hidden width of every network (the reference JAX code: two-layer MLPs of width 256)"""
+    """hidden width of every network (the reference JAX code: --network mlp --hidden 256)"""
     expansion: int = 4
     """SimBa block's inner expansion factor (inner width = expansion * hidden)"""
     critic_blocks: int = 3
@@ -95,6 +96,9 @@ class Args:
     """lower bound of the pre-tanh Gaussian's log standard deviation (CleanRL)"""
     log_std_max: float = 2.0
     """upper bound of the pre-tanh Gaussian's log standard deviation (CleanRL)"""
+    log_std_clip: bool = False
+    """clip the actor's log_std output to [log_std_min, log_std_max] (the reference JAX code, with
+    --log-std-min -10) instead of rescaling tanh of it into that range (CleanRL)"""
     init_alpha: float = 1.0
     """initial entropy temperature alpha (log_alpha = 0 as Haarnoja et al. and CleanRL)"""
     autotune: bool = True
@@ -193,7 +197,8 @@ class Args:
 # Networks. Twin critics are one stacked parameter tree (simba.init_ensemble) evaluated under vmap.
 # ---------------------------------------------------------------------------------------------------
 
-NETWORKS = {"simba": ("simba", "simba"), "plain": ("plain_critic", "plain_actor")}  # (critic kind, actor kind)
+NETWORKS = {"simba": ("simba", "simba"), "plain": ("plain_critic", "plain_actor"),
+            "mlp": ("mlp", "mlp")}  # (critic kind, actor kind)
 
 
 def init_params(key: jax.Array, args: Args, obs_size: int, action_size: int) -> dict:
@@ -219,11 +224,13 @@ def q_values(critic_params: dict, obs: jax.Array, action: jax.Array) -> jax.Arra
     return simba.apply_ensemble(critic_params, jnp.concatenate([obs, action], -1))[..., 0]
 
 
-def gaussian_params(actor_params: dict, obs, log_std_bounds: tuple, apply_fn: Callable = simba.apply):
-    """Mean and log_std of the pre-tanh Gaussian; log_std = lo + (hi - lo) (tanh(o) + 1) / 2 (CleanRL)."""
+def gaussian_params(actor_params: dict, obs, log_std_bounds: tuple, apply_fn: Callable = simba.apply,
+                    clip: bool = False):
+    """Mean and log_std of the pre-tanh Gaussian; log_std = lo + (hi - lo) (tanh(o) + 1) / 2 (CleanRL), or
+    clip(o, lo, hi) with `clip` (jaxrl_m's Policy)."""
     mean, o = jnp.split(apply_fn(actor_params, obs), 2, axis=-1)
     lo, hi = log_std_bounds
-    return mean, lo + 0.5 * (hi - lo) * (jnp.tanh(o) + 1.0)
+    return mean, jnp.clip(o, lo, hi) if clip else lo + 0.5 * (hi - lo) * (jnp.tanh(o) + 1.0)
 
 
 def tanh_gaussian_log_prob(mean: jax.Array, log_std: jax.Array, pre_tanh: jax.Array) -> jax.Array:
@@ -235,11 +242,12 @@ def tanh_gaussian_log_prob(mean: jax.Array, log_std: jax.Array, pre_tanh: jax.Ar
     return jnp.sum(log_normal - log_det, -1)
 
 
-def sample_action(actor_params: dict, obs, noise, log_std_bounds: tuple, apply_fn: Callable = simba.apply):
+def sample_action(actor_params: dict, obs, noise, log_std_bounds: tuple, apply_fn: Callable = simba.apply,
+                  clip: bool = False):
     """Reparameterised a = tanh(mean + exp(log_std) noise), noise ~ N(0, I), and log pi(a|s): ((..., A), (...,)).
 
     noise = 0 gives the deterministic action tanh(mean)."""
-    mean, log_std = gaussian_params(actor_params, obs, log_std_bounds, apply_fn)
+    mean, log_std = gaussian_params(actor_params, obs, log_std_bounds, apply_fn, clip)
     pre_tanh = mean + jnp.exp(log_std) * noise
     return jnp.tanh(pre_tanh), tanh_gaussian_log_prob(mean, log_std, pre_tanh)
 
@@ -260,7 +268,8 @@ def critic_loss(critic_params, target_critic_params, actor_params, alpha, batch:
     """sum_i mean (Q_i(s, a) - y)^2, y = r + gamma (1 - terminated) (min_i Q'_i(s', a') - alpha log pi(a'|s')),
     a' ~ pi(s') drawn with `next_noise`."""
     bounds = (args.log_std_min, args.log_std_max)
-    next_action, next_log_pi = sample_action(actor_params, batch.next_obs, next_noise, bounds)
+    next_action, next_log_pi = sample_action(actor_params, batch.next_obs, next_noise, bounds,
+                                             clip=args.log_std_clip)
     next_q = jnp.min(q_values(target_critic_params, batch.next_obs, next_action), 0) - alpha * next_log_pi
     target_q = jax.lax.stop_gradient(batch.reward + args.gamma * (1.0 - batch.terminated) * next_q)
     q = q_values(critic_params, batch.obs, batch.action)
@@ -269,7 +278,8 @@ def critic_loss(critic_params, target_critic_params, actor_params, alpha, batch:
 
 def actor_loss(actor_params, critic_params, alpha, batch: Batch, noise, args: Args):
     """mean(alpha log pi(a|s) - min_i Q_i(s, a)), a ~ pi(s) reparameterised with `noise`; aux: log pi (B,)."""
-    action, log_pi = sample_action(actor_params, batch.obs, noise, (args.log_std_min, args.log_std_max))
+    action, log_pi = sample_action(actor_params, batch.obs, noise, (args.log_std_min, args.log_std_max),
+                                   clip=args.log_std_clip)
     q_pi = jnp.min(q_values(critic_params, batch.obs, action), 0)
     return jnp.mean(alpha * log_pi - q_pi), log_pi
 
@@ -457,7 +467,8 @@ def make_train(args: Args, env, eval_env=None) -> TrainFns:
         action = jnp.where(state.step < state.warmup_until,
                            jax.random.uniform(k_random, (num_envs, action_size), minval=-1.0, maxval=1.0),
                            sample_action(state.learner.params["actor"], normalize(obs_norm, obs),
-                                         jax.random.normal(k_noise, (num_envs, action_size)), log_std_bounds)[0])
+                                         jax.random.normal(k_noise, (num_envs, action_size)), log_std_bounds,
+                                         clip=args.log_std_clip)[0])
         env_state = jax.vmap(env.step)(state.env_state, action)
         buffer, dropped = buffer_add(state.buffer, obs, action, env_state.reward, env_state.final_obs,
                                      env_state.terminated)
@@ -501,7 +512,7 @@ def make_train(args: Args, env, eval_env=None) -> TrainFns:
         def policy(obs, key):
             shape = obs.shape[:-1] + (action_size,)
             noise = jnp.zeros(shape) if args.eval_deterministic else jax.random.normal(key, shape)
-            return sample_action(actor, normalize(obs_norm, obs), noise, log_std_bounds)[0]
+            return sample_action(actor, normalize(obs_norm, obs), noise, log_std_bounds, clip=args.log_std_clip)[0]
         return evaluate_episodes(args, eval_env, policy, key)
 
     def warmup(state: RunnerState) -> RunnerState:

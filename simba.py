@@ -3,7 +3,7 @@
 Parameters are plain pytrees (dicts/lists of float32 arrays, no Python scalars as leaves), so they
 pass through jax.jit, jax.vmap, optax and jax.tree.map. `apply` works out the architecture from the
 keys present: {"proj", "blocks", "ln", "head"} is SimBa; {"layers", "norms"} is a plain stack
-(5 layers: critic, 3 layers: actor).
+(5 layers: critic, 3 layers: actor); {"layers"} alone is the ReLU MLP.
 
 Notation: Dense(x) = x W + b, LN(x) = g * (x - mu(x)) / sqrt(sigma^2(x) + 1e-6) + beta over the last
 axis (learnable g = 1, beta = 0 at init; eps 1e-6 as flax's default, used by FlowRL and SimBa).
@@ -19,7 +19,9 @@ kind="plain_critic" (FlowRL critic/value):
     Dense, LN, Dense, LN, GELU, Dense, LN, GELU, Dense, LN, Dense   (GELU: tanh approximation)
 kind="plain_actor" (FlowRL policy):
     Dense, LN, ELU, Dense, LN, ELU, Dense
-  Plain init: Xavier-uniform weights (the last one times `out_scale`), zero biases.
+kind="mlp" (jaxrl_m's MLP, HumanoidBench's SAC: two hidden layers, no layer norm):
+    Dense, ReLU, Dense, ReLU, Dense
+  Plain and MLP init: Xavier-uniform weights (the last one times `out_scale`), zero biases.
 
 Mixed precision: `apply` computes in its parameters' dtype, so `apply(cast(params, bf16), x)` runs bf16 matmuls
 and activations (layer-norm statistics in float32, float32 output) on bf16 copies of float32 parameters.
@@ -37,7 +39,7 @@ import jax
 import jax.numpy as jnp
 
 LN_EPS = 1e-6
-KINDS = ("simba", "plain_critic", "plain_actor")
+KINDS = ("simba", "plain_critic", "plain_actor", "mlp")
 _orthogonal = jax.nn.initializers.orthogonal
 _xavier = jax.nn.initializers.xavier_uniform()
 
@@ -90,6 +92,8 @@ def init(key, in_dim: int, out_dim: int, hidden: int = 512, num_blocks: int = 2,
     dims = [in_dim] + [hidden] * (n_layers - 1) + [out_dim]
     layers = [_dense_init(_fold(key, i), dims[i], dims[i + 1], _xavier, out_scale if i == n_layers - 1 else 1.0)
               for i in range(n_layers)]
+    if kind == "mlp":
+        return {"layers": layers}
     return {"layers": layers, "norms": [_ln_init(hidden) for _ in range(n_layers - 1)]}
 
 
@@ -113,6 +117,11 @@ def _apply(params: dict, x: jax.Array) -> jax.Array:
         for block in params["blocks"]:
             h = simba_block(block, h)
         return _dense(params["head"], _ln(params["ln"], h))
+    if "norms" not in params:  # mlp: Dense, ReLU, Dense, ReLU, Dense
+        h = x
+        for layer in params["layers"][:-1]:
+            h = jax.nn.relu(_dense(layer, h))
+        return _dense(params["layers"][-1], h)
     layers, norms = params["layers"], params["norms"]
     if len(layers) == 5:  # plain_critic: Dense, LN, Dense, LN, GELU, Dense, LN, GELU, Dense, LN, Dense
         h = _ln(norms[0], _dense(layers[0], x))

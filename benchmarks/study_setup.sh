@@ -2,7 +2,7 @@
 # The source study's setup on one GPU, as the anchor the fast configurations are compared with per env step
 # (docs/BENCHMARKS.md): FlowRL exactly as the README's "# the study's setup" command (one env, one update of batch
 # 256 per env step), the same at 16 envs and 16 updates per batched step (the study's update-to-data ratio,
-# collected in parallel), and SAC's study setup at 16 x 16; SEEDS seeds in one process each, the three processes
+# collected in parallel), and SAC's study setup (batch 64, its own MLPs) at 16 x 16; SEEDS seeds in one process each, the three processes
 # at once (benchmarks/concurrent_runs.sh), each stopped cleanly by --time-limit and continued by a second call:
 #
 #   bash benchmarks/study_setup.sh OUTDIR SECONDS [SEEDS] [resume]
@@ -16,6 +16,7 @@ limit=$((seconds - 75))  # the last evaluation and checkpoint fit before concurr
 R="--no-obs-norm --batch-size 256 --updates-per-step 1 --num-envs 1 --steps-per-chunk 1000 --num-seeds $seeds --impl jax"
 R="$R --eval-every 25000 --checkpoint-every 50000 --buffer-size 500000 --time-limit $limit"
 F="--network plain --hidden 512 --cfm-reduction mean --cfm-target squashed --recent-fraction 0.2 --no-eval-deterministic"
+S="--batch-size 64 --learning-starts 10000 --network mlp --hidden 256 --log-std-min -10 --log-std-clip --target-entropy -18.5"
 P="--num-envs 16 --updates-per-step 16 --steps-per-chunk 64 --eval-every 25600 --checkpoint-every 51200"
 from() {  # with "resume": --resume the newest checkpoint of run $1 (seed 1's; its siblings are found from it)
   [ "$resume" = resume ] || return 0
@@ -25,4 +26,4 @@ from() {  # with "resume": --resume the newest checkpoint of run $1 (seed 1's; i
 bash "$(dirname "$0")/concurrent_runs.sh" "$seconds" "$out" \
   "flowrl.py --seed 1 $R $F --exp-name study_flowrl_1env $(from study_flowrl_1env)" \
   "flowrl.py --seed 1 $R $F $P --exp-name study_flowrl_16env $(from study_flowrl_16env)" \
-  "sac.py --seed 1 $R --target-entropy -18.5 $P --exp-name study_sac_16env $(from study_sac_16env)"
+  "sac.py --seed 1 $R $S $P --exp-name study_sac_16env $(from study_sac_16env)"

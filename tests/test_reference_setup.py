@@ -17,6 +17,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import flowrl  # noqa: E402
+import simba  # noqa: E402
 import sac  # noqa: E402
 import snqf  # noqa: E402
 
@@ -35,9 +36,12 @@ FLOW_REFERENCE = dict(
 REFERENCE = {
     "flowrl": (flowrl, {**FLOW_REFERENCE, "expectile": 0.9, "weight_min": 1e-3, "weight_max": 1.0}),
     "snqf": (snqf, FLOW_REFERENCE),
-    "sac": (sac, dict(num_envs=1, updates_per_step=1, batch_size=256, target_entropy=-37 / 2, init_alpha=1.0,
+    # run_sac.py: batch_size 64, start_steps 1e4; sac.py: hidden_dims (256, 256) ReLU MLPs without layer norm,
+    # log_std clipped to [-10, 2], target entropy -|A| / 2, temperature 1
+    "sac": (sac, dict(num_envs=1, updates_per_step=1, batch_size=64, target_entropy=-37 / 2, init_alpha=1.0,
+                      network="mlp", hidden=256, log_std_min=-10.0, log_std_max=2.0, log_std_clip=True,
                       obs_norm=False, learning_rate=3e-4, gamma=0.99, policy_frequency=1,
-                      target_update_rate=0.005, learning_starts=5000, buffer_size=1_000_000)),
+                      target_update_rate=0.005, learning_starts=10_000, buffer_size=1_000_000)),
 }
 
 
@@ -118,3 +122,32 @@ def test_cpu_demo_parses_and_validates(script):
     args = tyro.cli(mod.Args, args=shlex.split(mod.CPU_DEMO))
     mod.validate_args(args)
     assert args.num_envs <= 64 and args.total_timesteps <= 50_000
+
+
+def test_sac_log_std_clip_is_jaxrl_m_policy():
+    """--log-std-clip: log_std = clip(o, lo, hi) of the head's second half (jaxrl_m's Policy, log_std_min -10),
+    the default the smooth lo + (hi - lo) (tanh(o) + 1) / 2; the log-density is the tanh-squashed Gaussian's
+    either way (distrax Tanh bijector), checked against numpy."""
+    args = tyro.cli(sac.Args, args=readme_command("sac"))
+    obs_size, act = 4, 3
+    actor = sac.init_params(jax.random.PRNGKey(0), sac.Args(network="mlp", hidden=8), obs_size, act)["actor"]
+    assert set(actor) == {"layers"} and len(actor["layers"]) == 3  # Dense, ReLU, Dense, ReLU, Dense
+    # A head scaled so that log_std spans both bounds.
+    actor["layers"][-1]["w"] = 40.0 * actor["layers"][-1]["w"]
+    obs = np.random.default_rng(0).standard_normal((64, obs_size)).astype(np.float32)
+    out = np.asarray(simba.apply(actor, obs), np.float64)
+    mean, o = out[:, :act], out[:, act:]
+    assert (o < -10).any() and (o > 2).any()
+    m, log_std = sac.gaussian_params(actor, obs, (args.log_std_min, args.log_std_max), clip=True)
+    np.testing.assert_allclose(m, mean, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(log_std, np.clip(o, -10, 2), rtol=1e-5, atol=1e-5)
+    _, smooth = sac.gaussian_params(actor, obs, (-10.0, 2.0))
+    np.testing.assert_allclose(smooth, -10 + 6 * (np.tanh(o) + 1), rtol=1e-5, atol=1e-5)
+    noise = np.random.default_rng(1).standard_normal((64, act)).astype(np.float32)
+    a, log_pi = sac.sample_action(actor, obs, noise, (-10.0, 2.0), clip=True)
+    ls = np.clip(o, -10, 2)
+    x = mean + np.exp(ls) * noise
+    ref = np.sum(-0.5 * noise**2 - ls - 0.5 * np.log(2 * np.pi) - np.log(1 - np.tanh(x) ** 2 + 1e-30), -1)
+    np.testing.assert_allclose(a, np.tanh(x), rtol=1e-5, atol=1e-6)
+    keep = np.all(np.abs(x) < 5, -1)  # where 1 - tanh^2 is representable in float64 without cancellation
+    np.testing.assert_allclose(np.asarray(log_pi)[keep], ref[keep], rtol=1e-4, atol=1e-3)

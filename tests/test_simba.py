@@ -7,7 +7,7 @@ import pytest
 
 import simba
 
-KINDS = ("simba", "plain_critic", "plain_actor")
+KINDS = ("simba", "plain_critic", "plain_actor", "mlp")
 IN, OUT, H = 6, 3, 32  # the small config all tests share, so that few kernels are compiled
 apply_jit = jax.jit(simba.apply)
 apply_ensemble_jit = jax.jit(simba.apply_ensemble)
@@ -50,6 +50,12 @@ def np_forward(params, x, kind):
         for b in params["blocks"]:
             h = h + np_dense(b["w2"], silu(np_dense(b["w1"], np_ln(b["ln"], h))))
         return np_dense(params["head"], np_ln(params["ln"], h))
+    if kind == "mlp":
+        L = params["layers"]
+        assert set(params) == {"layers"} and len(L) == 3
+        h = np.maximum(np_dense(L[0], x), 0.0)
+        h = np.maximum(np_dense(L[1], h), 0.0)
+        return np_dense(L[2], h)
     L, N = params["layers"], params["norms"]
     if kind == "plain_critic":
         h = np_ln(N[0], np_dense(L[0], x))
@@ -185,6 +191,8 @@ def test_num_params_hand_count():
     # plain_critic: 32 + 3 * (8*8+8) + 18 + 4 LNs * 16; plain_actor: 32 + 72 + 18 + 2 LNs * 16
     assert count(kind="plain_critic") == 330
     assert count(kind="plain_actor") == 154
+    # mlp (no LNs): 3*8+8 | 8*8+8 | 8*2+2
+    assert count(kind="mlp") == 32 + 72 + 18 == 122
     # On real arrays, the shared config: proj 6*32+32 | 2 x (64 + 32*128+128 + 128*32+32) | 64 | 32*3+3
     p = simba.init(jax.random.key(0), IN, OUT, hidden=H)
     assert simba.num_params(p) == 224 + 2 * (64 + 4224 + 4128) + 64 + 99 == 17219
@@ -305,3 +313,14 @@ def test_bfloat16_copies_compute_in_bf16_close_to_float32(kind):
     flat16 = np.concatenate([np.ravel(np.asarray(g, np.float32)) for g in jax.tree.leaves(g16)])
     cosine = flat32 @ flat16 / np.linalg.norm(flat32) / np.linalg.norm(flat16)
     assert cosine > 0.999, cosine
+
+
+def test_mlp_init_is_jaxrl_m_default_init():
+    """kind="mlp" as jaxrl_m's MLP: variance_scaling(1, fan_avg, uniform) weights, i.e. uniform on
+    +-sqrt(6 / (fan_in + fan_out)), and zero biases, on every layer (head scale 1 here)."""
+    p = simba.init(jax.random.key(3), 40, 24, hidden=64, kind="mlp")
+    for layer, (a, b) in zip(p["layers"], [(40, 64), (64, 64), (64, 24)]):
+        w, limit = np.asarray(layer["w"]), np.sqrt(6.0 / (a + b))
+        assert w.shape == (a, b) and np.abs(w).max() <= limit and np.abs(w).max() > 0.95 * limit
+        np.testing.assert_allclose(w.var(), limit**2 / 3, rtol=0.15)  # uniform(-l, l) has variance l^2 / 3
+        np.testing.assert_array_equal(np.asarray(layer["b"]), 0.0)

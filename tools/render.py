@@ -305,7 +305,7 @@ def make_policy(mod, args, actor_params, obs_norm, action_size: int = ACTION_SIZ
         def action(actor, norm, obs):
             noise = jnp.zeros(obs.shape[:-1] + (action_size,))
             return mod.sample_action(actor, simba.rsnorm_apply(norm, obs, clip=args.obs_clip), noise,
-                                     (args.log_std_min, args.log_std_max))[0]
+                                     (args.log_std_min, args.log_std_max), clip=args.log_std_clip)[0]
     elif name == "ppo":  # ppo.py make_train.evaluate with eval_deterministic: the mean (the env clips to [-1, 1])
         def action(actor, norm, obs):
             return simba.apply(actor, simba.rsnorm_apply(norm, obs, clip=args.obs_clip))
