@@ -377,9 +377,10 @@ def buffer_add(buffer: Buffer, obs, action, reward, next_obs, terminated):
 
 def buffer_sample(buffer: Buffer, key: jax.Array, batch_size: int, recent_fraction: float = 0.0,
                   recent_window: int = 2048) -> Batch:
-    """round(recent_fraction * batch_size) rows among the newest min(recent_window, size) ones, the rest uniform
-    among the filled ones."""
-    n_recent = round(recent_fraction * batch_size)  # static
+    """int((1 - recent_fraction) batch_size) rows uniform among the filled ones, the rest among the newest
+    min(recent_window, size) ones (the reference's int(0.8 B) and B - int(0.8 B): 204 and 52 of 256)."""
+    # static; + 1e-9 because e.g. (1 - 0.9) * 10 is 0.999... in floats
+    n_recent = batch_size - int((1.0 - recent_fraction) * batch_size + 1e-9)
     if n_recent == 0:
         idx = jax.random.randint(key, (batch_size,), 0, buffer.size)
     else:

@@ -103,6 +103,14 @@ def test_recent_fraction_draws_from_the_newest_rows(mod):
     uniform = mod.buffer_sample(buffer, jax.random.PRNGKey(3), batch)[0]
     np.testing.assert_array_equal(uniform, mod.buffer_sample(buffer, jax.random.PRNGKey(3), batch, 0.0, 3)[0])
     assert set(np.asarray(uniform[:, 0])) == set(range(4, 14))
+    # The split is the reference's: int(0.8 * 256) = 204 uniform rows first, then 256 - 204 = 52 from the window.
+    buffer = add(mod.buffer_init(100, 1, 1), range(100))
+    obs = np.stack([np.asarray(mod.buffer_sample(buffer, jax.random.PRNGKey(k), 256, 0.2, 3)[0][:, 0])
+                    for k in range(20)])
+    assert np.isin(obs[:, 204:], [97, 98, 99]).all() and not np.isin(obs[:, 203], [97, 98, 99]).all()
+    assert (~np.isin(obs[:, :204], [97, 98, 99])).mean() > 0.9  # uniform over 100 rows, 3 of them the window
+    obs = np.asarray(mod.buffer_sample(buffer, jax.random.PRNGKey(0), 10, 0.9, 3)[0][:, 0])
+    assert np.isin(obs[1:], [97, 98, 99]).all()  # 9 of 10 from the window, although (1 - 0.9) * 10 < 1 in floats
 
 
 @pytest.mark.parametrize("mod", [flowrl, snqf, sac])
