@@ -15,7 +15,8 @@ Algorithms and Applications", arXiv 1812.05905 ("the papers"). The baseline of t
     evaluate every eval_every env steps (a = tanh(mu))
 
 Policy: a tanh-squashed Gaussian. The actor (SimBa, 2 blocks, input s) outputs mean mu and o; CleanRL's
-bound log_std = lo + (hi - lo) (tanh(o) + 1) / 2 keeps log_std in [lo, hi] = [-5, 2]. Sampling is
+bound log_std = lo + (hi - lo) (tanh(o) + 1) / 2 keeps log_std in [lo, hi] = [-5, 2] (the reference JAX code:
+clip(o, -10, 2), --log-std-clip --log-std-min -10). Sampling is
 reparameterised: x = mu + exp(log_std) eps, eps ~ N(0, I), a = tanh(x), and (change of variables)
     log pi(a|s) = sum_j [ log N(x_j; mu_j, exp(log_std_j)^2) - log(1 - tanh(x_j)^2) ],
     log(1 - tanh(x)^2) = 2 (log 2 - x - softplus(-2x))            (exact, finite for any x).
@@ -44,6 +45,8 @@ hyperparameters. How this differs from flowrl.py (everything else is the same co
     step, as softlearning); CleanRL re-samples after it. One Adam learning rate (3e-4) for every
     parameter set, as Haarnoja et al.; CleanRL uses 1e-3 for the critic and alpha.
   * H_target = -action_dim, as the papers; the reference JAX code uses -action_dim / 2 (--target-entropy -18.5).
+  * SimBa networks of width 512; the reference JAX code's are ReLU MLPs of two 256-wide layers (--network mlp
+    --hidden 256), trained with one update of batch 64 per env step after 10,000 random ones.
 
 Shared choices (identical in flowrl.py):
   * Bootstrapping stops only at termination; time-limit truncations bootstrap from final_obs.
