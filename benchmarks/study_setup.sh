@@ -2,8 +2,9 @@
 # The source study's setup on one GPU, as the anchor the fast configurations are compared with per env step
 # (docs/BENCHMARKS.md): FlowRL exactly as the README's "# the study's setup" command (one env, one update of batch
 # 256 per env step), the same at 16 envs and 16 updates per batched step (the study's update-to-data ratio,
-# collected in parallel), and SAC's study setup (batch 64, its own MLPs) at 16 x 16; SEEDS seeds in one process each, the three processes
-# at once (benchmarks/concurrent_runs.sh), each stopped cleanly by --time-limit and continued by a second call:
+# collected in parallel), and SAC's study setup (batch 64, its own MLPs) at 16 x 16; SEEDS seeds in one process
+# each, the three processes at once (benchmarks/concurrent_runs.sh), each stopped cleanly by --time-limit and
+# continued by a second call:
 #
 #   bash benchmarks/study_setup.sh OUTDIR SECONDS [SEEDS] [resume]
 #
