@@ -381,8 +381,10 @@ class G1WindowEnv:
     # -- public API --------------------------------------------------------------------------
     def reset(self, key: jax.Array) -> EnvState:
         key, sub = jax.random.split(key)
+        # Not forwarded, unlike HumanoidBench's reset (mj_forward after setting qpos): a step runs the forward
+        # pass first and reads none of the last one's outputs (the integrator, not forward, writes qacc_warmstart),
+        # so the first step is the same bit for bit (tests/test_env.py), and reset compiles in seconds, not minutes.
         data, obs, head_pos0 = self._initial(sub)
-        data = mjx.forward(self.mx, data)  # as HumanoidBench's reset: mj_forward after setting qpos
         zero = jnp.zeros((), jnp.float32)
         return EnvState(data=data, obs=obs, final_obs=obs, reward=zero, terminated=zero, truncated=zero,
                         t=jnp.zeros((), jnp.int32), episode_return=zero, key=key, task=head_pos0,

@@ -262,6 +262,31 @@ def _c_reset(m, qpos):
     return d
 
 
+def test_a_step_does_not_depend_on_a_forward_before_it():
+    """Why reset skips HumanoidBench's mj_forward: mj_step runs the forward pass itself and reads none of the
+    previous one's outputs (the integrator, not mj_forward, writes qacc_warmstart), so stepping from a
+    forwarded and an unforwarded reset gives the same state bit for bit (C MuJoCo, float64, the env's model).
+    test_mjx_matches_c_mujoco then checks the MJX side: it steps the env from its unforwarded reset against
+    C MuJoCo from a forwarded one (_c_reset)."""
+    m = E.load_model(E.EnvConfig())
+    rng = np.random.default_rng(0)
+    lo, hi = m.actuator_ctrlrange.T
+    for _ in range(3):
+        qpos = m.key("qpos0").qpos + rng.uniform(-E.RESET_NOISE, E.RESET_NOISE, m.nq)
+        forwarded, plain = _c_reset(m, qpos), mujoco.MjData(m)
+        plain.qpos[:] = qpos
+        assert not np.array_equal(forwarded.xpos, plain.xpos)  # the forward pass did fill the derived fields
+        for _ in range(3):
+            ctrl = lo + (rng.uniform(-1, 1, m.nu) + 1) / 2 * (hi - lo)
+            for d in (forwarded, plain):
+                d.ctrl[:] = ctrl
+                for _ in range(E.FRAME_SKIP):
+                    mujoco.mj_step(m, d)
+            for field in ("qpos", "qvel", "qacc_warmstart", "xpos", "sensordata"):
+                np.testing.assert_array_equal(getattr(forwarded, field), getattr(plain, field), err_msg=field)
+            assert forwarded.ncon == plain.ncon
+
+
 def test_mjx_matches_c_mujoco(sim):
     """60 env steps (600 MuJoCo steps) of fixed random actions, across auto-resets, MJX vs C MuJoCo
     on the same compiled model (reference solver settings, hand-tool contacts masked: see `sim`).
