@@ -530,7 +530,15 @@ def run_random_baseline(args: Args) -> dict:
 def run_bench(args: Args) -> dict:
     env = G1WindowEnv(args.env, num_envs=args.num_envs)
     key = jax.random.PRNGKey(args.seed)
-    state = jax.jit(jax.vmap(env.reset))(jax.random.split(key, args.num_envs))
+    keys = jax.random.split(key, args.num_envs)
+    t0 = time.perf_counter()
+    reset = jax.jit(jax.vmap(env.reset)).lower(keys).compile()
+    reset_compile_s = time.perf_counter() - t0
+    state = reset(keys)
+    # what a forward pass in reset (HumanoidBench's mj_forward, left out here) would add to its compile
+    t0 = time.perf_counter()
+    jax.jit(jax.vmap(functools.partial(mjx.forward, env.mx))).lower(state.data).compile()
+    forward_compile_s = time.perf_counter() - t0
     rollout = random_rollout_fn(env, args.bench_steps)
     t0 = time.perf_counter()
     compiled = rollout.lower(state, key).compile()
@@ -543,7 +551,8 @@ def run_bench(args: Args) -> dict:
     (state, key), out = compiled(state, key)
     jax.block_until_ready(out)
     run_s = time.perf_counter() - t0
-    return dict(impl=env.impl, num_envs=args.num_envs, compile_s=compile_s, first_call_s=first_s,
+    return dict(impl=env.impl, num_envs=args.num_envs, reset_compile_s=reset_compile_s,
+                forward_compile_s=forward_compile_s, compile_s=compile_s, first_call_s=first_s,
                 steps_per_s=args.num_envs * args.bench_steps / run_s, overflow=float(np.sum(out[4])),
                 nonfinite=float(np.sum(out[3])), device=str(jax.devices()[0]))
 
@@ -554,7 +563,8 @@ if __name__ == "__main__":
     args = tyro.cli(Args)
     if args.bench:
         r = run_bench(args)
-        print(f"impl={r['impl']} envs={r['num_envs']} device={r['device']}: compile {r['compile_s']:.1f} s, "
+        print(f"impl={r['impl']} envs={r['num_envs']} device={r['device']}: reset compile {r['reset_compile_s']:.1f} s "
+              f"(a forward pass would add {r['forward_compile_s']:.1f} s), compile {r['compile_s']:.1f} s, "
               f"first call {r['first_call_s']:.1f} s, {r['steps_per_s']:,.0f} env steps/s "
               f"(overflow {r['overflow']:.0f}, nonfinite {r['nonfinite']:.0f})")
     else:

@@ -50,8 +50,11 @@ def main(args: Args):
                 out = p.stdout + p.stderr
             except subprocess.TimeoutExpired:
                 out = "timeout"
-            m = re.search(r"compile ([\d.]+) s, first call ([\d.]+) s, ([\d,]+) env steps/s \(overflow (\d+)", out)
+            r = re.search(r"reset compile ([\d.]+) s \(a forward pass would add ([\d.]+) s\)", out)
+            m = re.search(r"\), compile ([\d.]+) s, first call ([\d.]+) s, ([\d,]+) env steps/s \(overflow (\d+)", out)
             row = dict(impl=impl, num_envs=n, extra=args.extra, wall_s=round(time.time() - t0, 1),
+                       reset_compile_s=float(r.group(1)) if r else None,
+                       forward_compile_s=float(r.group(2)) if r else None,
                        compile_s=float(m.group(1)) if m else None, first_call_s=float(m.group(2)) if m else None,
                        steps_per_s=int(m.group(3).replace(",", "")) if m else None,
                        overflow=int(m.group(4)) if m else None, error=None if m else out[-2000:])
@@ -59,11 +62,13 @@ def main(args: Args):
             with open(args.out, "a") as f:
                 f.write(json.dumps(row) + "\n")
             print(json.dumps(row), flush=True)
-    print("\n| impl | envs | extra | compile (s) | first call (s) | env steps/s |")
-    print("|---|---|---|---|---|---|")
+    print("\n| impl | envs | extra | reset compile (s) | + a forward in reset (s) | compile (s) | first call (s) "
+          "| env steps/s |")
+    print("|---|---|---|---|---|---|---|---|")
     for r in rows:
         sps = f"{r['steps_per_s']:,}" if r["steps_per_s"] else "failed"
-        print(f"| {r['impl']} | {r['num_envs']} | {r['extra']} | {r['compile_s']} | {r['first_call_s']} | {sps} |")
+        print(f"| {r['impl']} | {r['num_envs']} | {r['extra']} | {r['reset_compile_s']} | {r['forward_compile_s']} "
+              f"| {r['compile_s']} | {r['first_call_s']} | {sps} |")
 
 
 if __name__ == "__main__":
