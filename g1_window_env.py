@@ -27,6 +27,9 @@ with C MuJoCo's contact list.
     state = jax.vmap(env.reset)(jax.random.split(key, 1024))
     state = jax.jit(jax.vmap(env.step))(state, actions)   # auto-resets finished envs
 
+What the training scripts log of it: `episode_stats` of each batched step and `episode_metrics` of a chunk's
+(returns, lengths, termination causes, non-finite steps, reward terms), and `evaluate_policy` (EVAL_KEYS).
+
 Command line: `python g1_window_env.py` runs a uniform-random-action baseline (100 parallel
 episodes); `python g1_window_env.py --bench --num-envs 8192` measures env steps per second.
 """
@@ -458,6 +461,77 @@ def split_shared(tree):
         it = iter(mapped_leaves)
         return jax.tree.unflatten(treedef, [next(it) if k else x for x, k in zip(leaves, mapped)])
     return [x for x, k in zip(leaves, mapped) if k], rebuild
+
+
+# ----------------------------------------------------------------------------------------------
+# What the training scripts log: episode statistics of the training envs, and evaluation
+# ----------------------------------------------------------------------------------------------
+EVAL_KEYS = ("eval/episodic_return", "eval/episodic_length", "eval/success_rate")
+
+
+def episode_stats(env_state) -> dict:
+    """Sums over the envs of one batched env step: returns and lengths of the episodes that ended, their number,
+    how many of them ended by each termination cause, the env steps flagged info['nonfinite'] (the env reset them),
+    and the mean of every reward term. episode_metrics turns a chunk's stacked stats into its metrics."""
+    info = env_state.info
+    done = (env_state.terminated + env_state.truncated) > 0
+    return {
+        "return_sum": jnp.sum(jnp.where(done, info["episode_return"], 0.0)),
+        "length_sum": jnp.sum(jnp.where(done, info["episode_length"], 0.0)),
+        "episodes": jnp.sum(done),
+        **{f"{cause}_sum": jnp.sum(done & (info[cause] > 0)) for cause in TERMINATION_CAUSES},
+        "nonfinite_env_steps": jnp.sum(info["nonfinite"] > 0),
+        **{f"reward_terms/{k}": jnp.mean(v) for k, v in info["terms"].items()},
+    }
+
+
+def episode_metrics(stats: dict) -> dict:
+    """charts/* and reward_terms/* of stacked episode_stats (a leading axis of env steps): the mean return and length
+    of the episodes that ended (NaN if none did), their number, the fraction that ended by each termination cause,
+    the non-finite env steps, and every reward term's mean."""
+    episodes = jnp.sum(stats["episodes"])
+    per_episode = jnp.where(episodes > 0, episodes, jnp.nan)
+    return {
+        "charts/episodic_return": jnp.sum(stats["return_sum"]) / per_episode,
+        "charts/episodic_length": jnp.sum(stats["length_sum"]) / per_episode,
+        "charts/episodes": episodes.astype(jnp.float32),
+        **{f"charts/{cause}_fraction": jnp.sum(stats[f"{cause}_sum"]) / per_episode for cause in TERMINATION_CAUSES},
+        "charts/nonfinite_env_steps": jnp.sum(stats["nonfinite_env_steps"]).astype(jnp.float32),
+        **{k: jnp.mean(v) for k, v in stats.items() if k.startswith("reward_terms/")},
+    }
+
+
+def evaluate_policy(eval_env, policy, key: jax.Array, num_episodes: int, max_steps: int = 0) -> dict:
+    """EVAL_KEYS of num_episodes parallel episodes of at most max_steps steps (0: the env's episode length) with
+    policy(obs, key) -> action; only each env's first episode counts. Steps until all of them have ended."""
+    max_steps = max_steps or eval_env.episode_length
+    k_reset, k_noise = jax.random.split(key)
+
+    def body(carry, k):
+        env_leaves, ret, length, success, finished = carry
+        env_state = with_shared(env_leaves)
+        env_state = jax.vmap(eval_env.step)(env_state, policy(env_state.obs, k))
+        live = ~finished
+        done = (env_state.terminated + env_state.truncated) > 0
+        ret = ret + jnp.where(live, env_state.reward, 0.0)
+        success = jnp.where(live & done, env_state.info["success"] > 0, success)
+        return (split_shared(env_state)[0], ret, length + live, success, finished | done), None
+
+    env_state = jax.vmap(eval_env.reset)(jax.random.split(k_reset, num_episodes))
+    # Under a vmap over seeds the loop's predicate differs per seed, so jax.lax.while_loop batches its whole
+    # carry; the buffers that MJX's Warp Data shares among envs must not gain a seed axis (vmap_mapped), so
+    # they stay out of the carry: scratch space and constants, which every step rewrites or only reads.
+    env_leaves, with_shared = split_shared(env_state)
+    zeros = jnp.zeros(num_episodes)
+    carry = (env_leaves, zeros, zeros, jnp.zeros(num_episodes, bool), jnp.zeros(num_episodes, bool))
+    keys = jax.random.split(k_noise, max_steps)
+    # Stop once every env's first episode has ended: MJX steps are latency-bound at a few envs, and early
+    # in training episodes last tens of steps, not max_steps.
+    _, (_, ret, length, success, finished) = jax.lax.while_loop(
+        lambda c: (c[0] < max_steps) & ~jnp.all(c[1][-1]),
+        lambda c: (c[0] + 1, body(c[1], keys[c[0]])[0]), (jnp.zeros((), jnp.int32), carry))
+    success = jnp.where(finished, success, ret >= SUCCESS_RETURN)  # rewards are >= 0 on g1-window-v0
+    return dict(zip(EVAL_KEYS, (jnp.mean(ret), jnp.mean(length), jnp.mean(success.astype(jnp.float32)))))
 
 
 # ----------------------------------------------------------------------------------------------

@@ -43,27 +43,11 @@ one Adam (eps 1e-5) step on all parameters after clipping the global gradient no
 update_epochs epochs over num_minibatches minibatches, reshuffled every epoch. Diagnostics:
 approx_kl = mean((rho - 1) - log rho) (Schulman's k3 estimator, as CleanRL), clipfrac = mean(|rho - 1| > eps).
 
-Choices, against PureJaxRL's and CleanRL's ppo_continuous_action.py ("the references"; docs/ALGORITHMS.md 4):
-  * Truncations bootstrap from V(final_obs) (above). Both references treat a truncation as a
-    termination (PureJaxRL's `done`, CleanRL's `next_done = terminations | truncations`).
-  * Networks: separate actor and critic from simba.py (SimBa, or the plain FlowRL stacks with
-    --network plain) instead of 2 x 64 tanh MLPs. The actor's head starts at scale 0.01 and the
-    critic's at 1.0 (the references' orthogonal gains); log_std starts at init_log_std (0, as both).
-  * Observations: RSNorm (SimBa), updated with every env step's batch before acting (as their
-    NormalizeVecObs / NormalizeObservation wrappers), clipped to +-obs_clip (CleanRL: 10; PureJaxRL: no
-    clip). The rollout stores the normalised observation, so log pi_old and the update see the same inputs.
-  * Rewards (--norm-reward, default on, as both): r / sqrt(Var[G] + 1e-8), G a per-env discounted
-    running return G <- gamma G + r, reset after an episode's last step, Var by RSNorm's merge
-    (PureJaxRL's NormalizeVecReward; CleanRL's NormalizeReward, which also clips to +-10: we do not).
-    Returns in the logs are always the env's raw returns.
-  * Value clipping is a flag (--clip-vloss, default on as CleanRL; PureJaxRL always clips);
-    Andrychowicz et al. 2021 found it does not help, try --no-clip-vloss.
-  * Defaults: 2048 envs x 32 steps = 65,536 transitions per iteration, 32 minibatches of 2,048,
-    4 epochs (PureJaxRL: 2048 x 10, 32 minibatches, 4 epochs; CleanRL: 1 x 2048, 32, 10), lr 3e-4
-    without annealing (PureJaxRL's; CleanRL anneals: --anneal-lr), gamma 0.99, lambda 0.95, eps 0.2,
-    ent_coef 0, vf_coef 0.5, max_grad_norm 0.5 (both). 50M env steps (PureJaxRL's default; the source
-    study's PPO reports 19-21 at 20M).
-  * Logged losses are averaged over every accepted minibatch update of a chunk (CleanRL logs the last).
+Choices against PureJaxRL's and CleanRL's ppo_continuous_action.py ("the references"; docs/ALGORITHMS.md 4 has
+them in full): truncations bootstrap from V(final_obs) where both references treat them as terminations; SimBa
+networks (--network plain: the FlowRL stacks) instead of 2 x 64 tanh MLPs; RSNorm observations, stored
+normalised in the rollout; reward scaling by the running return's std (--norm-reward, without CleanRL's clip);
+value clipping on (--clip-vloss); logged losses averaged over a chunk's accepted minibatch updates.
 How the script runs (scan layout, devices, non-finite guards): the notes below the fence line.
 """
 
@@ -94,57 +78,30 @@ from g1_window_env import SUCCESS_RETURN, TERMINATION_CAUSES, split_shared, vmap
 
 @dataclass
 class Args:
-    network: str = "simba"
-    """network family: "simba" (residual SimBa blocks, docs/ALGORITHMS.md 3) or "plain" (the original FlowRL MLPs)"""
-    hidden: int = 256
-    """hidden width of the actor and the critic (PPO's 65k-transition batches x 4 epochs make the update's
-    cost grow with the width squared; 256 is also flowrl.py's and snqf.py's default, sac.py's is 512)"""
-    expansion: int = 4
-    """SimBa block's inner expansion factor (inner width = expansion * hidden)"""
-    critic_blocks: int = 2
-    """SimBa blocks of the critic V(s) (docs/ALGORITHMS.md 3: 2 for a value network)"""
-    actor_blocks: int = 2
-    """SimBa blocks of the actor mu(s)"""
-    init_log_std: float = 0.0
-    """initial log standard deviation of every action dimension (state-independent, learned)"""
-    learning_rate: float = 3e-4
-    """Adam learning rate of all parameters (both references: 3e-4)"""
-    anneal_lr: bool = False
-    """anneal the learning rate linearly to 0 over total_timesteps, per iteration (as CleanRL); a resumed
-    run with another total_timesteps continues on the new schedule"""
-    gamma: float = 0.99
-    """discount factor (both references: 0.99)"""
-    gae_lambda: float = 0.95
-    """lambda of GAE(lambda) (both references: 0.95)"""
-    clip_coef: float = 0.2
-    """eps of the clipped surrogate (and of the value clipping; both references: 0.2)"""
-    clip_vloss: bool = True
-    """clip the value update to +-clip_coef around the rollout's values (CleanRL's clipped value loss)"""
-    norm_adv: bool = True
-    """normalise advantages to zero mean and unit std per minibatch"""
-    ent_coef: float = 0.0
-    """coefficient of the entropy bonus (both references: 0)"""
-    vf_coef: float = 0.5
-    """coefficient of the value loss (both references: 0.5)"""
-    max_grad_norm: float = 0.5
-    """clip the global norm of the gradient (actor, log_std and critic together) to this (both references: 0.5)"""
-    norm_reward: bool = True
-    """divide rewards by the running std of a per-env discounted return (PureJaxRL's NormalizeVecReward)"""
-    obs_clip: float = 10.0
-    """RSNorm-normalised observations are clipped to +-obs_clip"""
-    num_envs: int = 2048
-    """parallel training envs per seed (PureJaxRL: 2048; CleanRL: 1)"""
-    num_steps: int = 32
-    """rollout length: steps of every env per iteration; one iteration's batch is num_envs * num_steps
-    transitions (65,536 at the defaults; PureJaxRL: 10 steps; CleanRL: 2048)"""
-    update_epochs: int = 4
-    """passes over each rollout's batch, reshuffled into minibatches every pass (PureJaxRL: 4; CleanRL: 10)"""
-    num_minibatches: int = 32
-    """minibatches per epoch; each holds num_envs * num_steps / num_minibatches transitions (2,048 at the defaults;
-    both references: 32 minibatches)"""
+    network: Literal["simba", "plain"] = "simba"  # SimBa residual blocks (docs/ALGORITHMS.md 3) or the FlowRL MLPs
+    hidden: int = 256  # hidden width of the actor and the critic (the update's cost grows with its square)
+    expansion: int = 4  # SimBa block's inner expansion factor (inner width = expansion * hidden)
+    critic_blocks: int = 2  # SimBa blocks of the critic V(s) (docs/ALGORITHMS.md 3: 2 for a value network)
+    actor_blocks: int = 2  # SimBa blocks of the actor mu(s)
+    init_log_std: float = 0.0  # initial log standard deviation of every action dimension (state-independent, learned)
+    learning_rate: float = 3e-4  # Adam learning rate of all parameters (both references: 3e-4)
+    anneal_lr: bool = False  # anneal the learning rate linearly to 0 over total_timesteps, per iteration (CleanRL)
+    gamma: float = 0.99  # discount factor (both references: 0.99)
+    gae_lambda: float = 0.95  # lambda of GAE(lambda) (both references: 0.95)
+    clip_coef: float = 0.2  # eps of the clipped surrogate and of the value clipping (both references: 0.2)
+    clip_vloss: bool = True  # clip the value update to +-clip_coef around the rollout's values (CleanRL)
+    norm_adv: bool = True  # normalise advantages to zero mean and unit std per minibatch
+    ent_coef: float = 0.0  # coefficient of the entropy bonus (both references: 0)
+    vf_coef: float = 0.5  # coefficient of the value loss (both references: 0.5)
+    max_grad_norm: float = 0.5  # clip the global gradient norm (actor, log_std and critic together; both: 0.5)
+    norm_reward: bool = True  # divide rewards by the running std of a per-env discounted return (PureJaxRL)
+    obs_clip: float = 10.0  # RSNorm-normalised observations are clipped to +-obs_clip
+    num_envs: int = 2048  # parallel training envs per seed (PureJaxRL: 2048; CleanRL: 1)
+    num_steps: int = 32  # rollout steps of every env per iteration (PureJaxRL: 10; CleanRL: 2048)
+    update_epochs: int = 4  # passes over each rollout, reshuffled into minibatches every pass (PureJaxRL: 4)
+    num_minibatches: int = 32  # minibatches per epoch (2,048 transitions each at the defaults; both references: 32)
     target_kl: float | None = None
-    """skip an iteration's remaining epochs once an epoch's last minibatch has approx_kl above this (CleanRL's
-    early stop; off by default, as in both references; CleanRL suggests 0.015)"""
+    """skip an iteration's remaining epochs once an epoch ends with approx_kl above this (CleanRL's early stop: 0.015)"""
     # --- run and scale -------------------------------------------------------------------------------------
     exp_name: str = os.path.splitext(os.path.basename(__file__))[0]
     """experiment name; each seed logs to runs/<exp_name>__<seed>__<unix time>/"""

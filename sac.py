@@ -27,33 +27,16 @@ Temperature:                  mean(-alpha (log pi(a|s) + H_target)), alpha = exp
                               H_target = -action_dim (37 on g1-window-v0), log pi gradient-stopped (2018b Eq. 18)
 Three parameter sets: actor, twin critic (+ its target), log_alpha.
 
-"The reference JAX code" is the source study's SAC, HumanoidBench's (KshitijBhat/humanoid-bench,
-jaxrl_m/examples/mujoco/sac.py); CleanRL's is sac_continuous_action.py. docs/ALGORITHMS.md section 4 has their
-hyperparameters. How this differs from flowrl.py (everything else is the same code):
-  * Gaussian policy in place of the flow: no velocity field, flow steps or CFM term, no Q_beta* / V_beta*;
-    the entropy term enters the critic target and the actor loss, and alpha is learnt.
-  * Targets: the same `target_update_rate` flag with the same convention (target <- (1 - rate) target
-    + rate online, applied with each policy update), but SAC's standard values: rate 0.005 (= tau of
-    Haarnoja et al., CleanRL, jaxrl) and --policy-frequency 1, so actor, temperature and targets update
-    after every critic update as in Haarnoja et al. FlowRL's 0.95 comes from its own reference code and
-    would make the target nearly the online critic; `--target-update-rate 0.95 --policy-frequency 2`
-    reproduces flowrl.py's schedule. (CleanRL's delayed variant: --policy-frequency 2, which there also
-    takes 2 actor steps per delay; here it takes one.)
-  * Exploration samples from pi (no added noise); evaluation is deterministic, a = tanh(mu) (the sampling
-    path with eps = 0), as flowrl.py's a^0 = 0; --no-eval-deterministic samples.
-  * The temperature loss reuses log pi of the actor step's sample (taken before the actor's optimiser
-    step, as softlearning); CleanRL re-samples after it. One Adam learning rate (3e-4) for every
-    parameter set, as Haarnoja et al.; CleanRL uses 1e-3 for the critic and alpha.
+"The reference JAX code" is HumanoidBench's SAC (KshitijBhat/humanoid-bench, jaxrl_m/examples/mujoco/sac.py),
+the source study's baseline; docs/ALGORITHMS.md section 4 has its hyperparameters and the choices every script
+shares. How this differs from flowrl.py (everything else is the same code):
+  * A Gaussian policy in place of the flow; the entropy term enters the critic target and the actor loss.
+  * Targets: flowrl.py's `target_update_rate` convention with SAC's values, rate 0.005 (tau) and
+    --policy-frequency 1, so actor, temperature and targets update after every critic update.
+  * The temperature loss reuses log pi of the actor step's sample (as softlearning; CleanRL re-samples).
   * H_target = -action_dim, as the papers; the reference JAX code uses -action_dim / 2 (--target-entropy -18.5).
   * SimBa networks of width 512; the reference JAX code's are ReLU MLPs of two 256-wide layers (--network mlp
     --hidden 256), trained with one update of batch 64 per env step after 10,000 random ones.
-
-Shared choices (identical in flowrl.py):
-  * Bootstrapping stops only at termination; time-limit truncations bootstrap from final_obs.
-  * Observations are stored raw and normalised at use with RSNorm (SimBa), which is updated with
-    every collected batch; the reference codes feed them raw (--no-obs-norm).
-  * num_envs envs and updates_per_step updates per batched env step instead of one env and one update per
-    env step (standard single-env SAC: --num-envs 1 --updates-per-step 1 --batch-size 256).
 How the script runs (scan layout, warm-up, devices, non-finite guards): the notes below the fence line.
 """
 
@@ -84,67 +67,33 @@ from g1_window_env import SUCCESS_RETURN, TERMINATION_CAUSES, split_shared, vmap
 
 @dataclass
 class Args:
-    network: str = "simba"
-    """network family: "simba" (residual SimBa blocks, docs/ALGORITHMS.md 3), "plain" (the original FlowRL MLPs)
-    or "mlp" (two ReLU hidden layers, no layer norm: the reference JAX code's)"""
-    hidden: int = 512
-    """hidden width of every network (the reference JAX code: --network mlp --hidden 256)"""
-    expansion: int = 4
-    """SimBa block's inner expansion factor (inner width = expansion * hidden)"""
-    critic_blocks: int = 3
-    """SimBa blocks of each critic network"""
-    actor_blocks: int = 2
-    """SimBa blocks of the actor (outputs the Gaussian's mean and log_std)"""
-    log_std_min: float = -5.0
-    """lower bound of the pre-tanh Gaussian's log standard deviation (CleanRL)"""
-    log_std_max: float = 2.0
-    """upper bound of the pre-tanh Gaussian's log standard deviation (CleanRL)"""
-    log_std_clip: bool = False
-    """clip the actor's log_std output to [log_std_min, log_std_max] (the reference JAX code, with
-    --log-std-min -10) instead of rescaling tanh of it into that range (CleanRL)"""
-    init_alpha: float = 1.0
-    """initial entropy temperature alpha (log_alpha = 0 as Haarnoja et al. and CleanRL)"""
-    autotune: bool = True
-    """learn alpha towards the target entropy (Haarnoja et al. 2018b); --no-autotune keeps alpha = init_alpha"""
-    target_entropy: float | None = None
-    """target entropy of the temperature loss; None means -action_dim (-37 on g1-window-v0)"""
-    learning_rate: float = 3e-4
-    """Adam learning rate of every network (Haarnoja et al.: 3e-4)"""
-    gamma: float = 0.99
-    """discount factor (Haarnoja et al. and the reference JAX code: 0.99)"""
-    policy_frequency: int = 1
-    """critic updates per actor update; the temperature and target networks are updated together with
-    the actor (Haarnoja et al.: 1; CleanRL's delayed variant: 2)"""
-    target_update_rate: float = 0.005
-    """Polyak factor, flowrl.py's convention: target <- (1 - rate) target + rate online, once per actor
-    update; the default is SAC's standard tau = 0.005 (flowrl.py: 0.95 every 2 critic updates)"""
-    obs_norm: bool = True
-    """normalise observations with RSNorm (SimBa) before every network; --no-obs-norm feeds raw observations,
-    as the reference codes"""
-    obs_clip: float = 10.0
-    """RSNorm-normalised observations are clipped to +-obs_clip"""
-    num_envs: int = 1024
-    """parallel training envs per seed. Standard single-env SAC (one env, 1 update per env step, batch 256,
-    as Haarnoja et al. and CleanRL): --num-envs 1 --updates-per-step 1 --batch-size 256"""
-    updates_per_step: int = 16
-    """gradient updates per batched env step; the update-to-data ratio is updates_per_step / num_envs
-    (reference: 1 / 1; this default: docs/BENCHMARKS.md section 4)"""
-    batch_size: int = 1024
-    """minibatch size of every update (reference: 256)"""
-    compute_dtype: str = "float32"
-    """dtype the gradient updates compute the networks in: "float32", or "bfloat16" (bf16 copies of the float32
-    parameters: bf16 matmuls and activations, layer norms in float32; parameters, Adam's state and acting stay
-    float32)"""
-    buffer_size: int = 1_000_000
-    """replay capacity per seed (circular, on device)"""
-    recent_fraction: float = 0.0
-    """fraction of every minibatch drawn from the newest --recent-window transitions, the rest uniformly from the
-    whole buffer (FlowRL's reference codes: 0.2 of the newest 2048; 0: uniform)"""
-    recent_window: int = 2048
-    """number of newest transitions that --recent-fraction draws from (FlowRL's reference codes: 2048)"""
-    learning_starts: int = 5000
-    """length of the warm-up in env steps: uniform-random actions, no updates (rounded up to whole batched steps;
-    the reference JAX code: 5000)"""
+    network: Literal["simba", "plain", "mlp"] = "simba"
+    """SimBa residual blocks (docs/ALGORITHMS.md 3), the FlowRL MLPs, or two ReLU layers (the reference JAX code's)"""
+    hidden: int = 512  # hidden width of every network (the reference JAX code: --network mlp --hidden 256)
+    expansion: int = 4  # SimBa block's inner expansion factor (inner width = expansion * hidden)
+    critic_blocks: int = 3  # SimBa blocks of each critic network
+    actor_blocks: int = 2  # SimBa blocks of the actor (outputs the Gaussian's mean and log_std)
+    log_std_min: float = -5.0  # lower bound of the pre-tanh Gaussian's log standard deviation (CleanRL)
+    log_std_max: float = 2.0  # upper bound of the pre-tanh Gaussian's log standard deviation (CleanRL)
+    log_std_clip: bool = False  # clip log_std to its bounds (the reference JAX code) instead of CleanRL's tanh rescale
+    init_alpha: float = 1.0  # initial entropy temperature alpha (log_alpha = 0 as Haarnoja et al. and CleanRL)
+    autotune: bool = True  # learn alpha towards the target entropy (2018b); --no-autotune keeps alpha = init_alpha
+    target_entropy: float | None = None  # target entropy of the temperature loss; None: -action_dim (-37 here)
+    learning_rate: float = 3e-4  # Adam learning rate of every network (Haarnoja et al.: 3e-4)
+    gamma: float = 0.99  # discount factor (Haarnoja et al. and the reference JAX code: 0.99)
+    policy_frequency: int = 1  # critic updates per actor, temperature and target update (CleanRL's delayed: 2)
+    target_update_rate: float = 0.005  # Polyak, flowrl.py's convention: target <- (1 - rate) target + rate online
+    obs_norm: bool = True  # normalise observations with RSNorm (SimBa); --no-obs-norm: raw, as the reference codes
+    obs_clip: float = 10.0  # RSNorm-normalised observations are clipped to +-obs_clip
+    num_envs: int = 1024  # parallel training envs per seed (single-env SAC: --num-envs 1 --updates-per-step 1)
+    updates_per_step: int = 16  # gradient updates per batched env step (this default: docs/BENCHMARKS.md 4)
+    batch_size: int = 1024  # minibatch size of every update (reference: 256)
+    compute_dtype: Literal["float32", "bfloat16"] = "float32"
+    """dtype the updates compute in; bfloat16: bf16 copies of the float32 parameters (layer norms, Adam stay float32)"""
+    buffer_size: int = 1_000_000  # replay capacity per seed (circular, on device)
+    recent_fraction: float = 0.0  # minibatch share from the newest --recent-window transitions (FlowRL's refs: 0.2)
+    recent_window: int = 2048  # number of newest transitions that --recent-fraction draws from
+    learning_starts: int = 5000  # env steps of warm-up: random actions, no updates (the reference JAX code: 5000)
     # --- run and scale -------------------------------------------------------------------------------------
     exp_name: str = os.path.splitext(os.path.basename(__file__))[0]
     """experiment name; each seed logs to runs/<exp_name>__<seed>__<unix time>/"""

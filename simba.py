@@ -146,6 +146,19 @@ def init_ensemble(key, n: int, *args, **kwargs) -> dict:
     return jax.tree.map(lambda *m: jnp.stack(m), *members)
 
 
+def seed_by_seed(init_fn):
+    """init_fn(key), but vmapped over seeds it builds one seed after another (lax.map) instead of batching them,
+    for the same deadlock as init_ensemble's (several batched QRs in one jitted program on few CPU cores): the
+    training scripts' parameter init goes through it, so that jax.vmap(train) over seeds runs."""
+    init_fn = jax.custom_batching.custom_vmap(init_fn)
+
+    @init_fn.def_vmap
+    def _(axis_size, in_batched, keys):
+        out = jax.lax.map(init_fn, keys)
+        return out, jax.tree.map(lambda _: True, out)
+    return init_fn
+
+
 def apply_ensemble(params: dict, x: jax.Array) -> jax.Array:
     """The same x through every member: (..., in_dim) -> (n, ..., out_dim)."""
     return jax.vmap(apply, in_axes=(0, None))(params, x)
@@ -186,6 +199,12 @@ def rsnorm_update(state: RSNormState, batch: jax.Array) -> RSNormState:
     mean = state.mean + delta * (n / total)
     m2 = state.var * state.count + b_var * n + jnp.square(delta) * (state.count * n / total)
     return RSNormState(mean, m2 / total, total)
+
+
+def rsnorm_update_finite(state: RSNormState, batch: jax.Array) -> RSNormState:
+    """rsnorm_update with `batch`, skipped (the state unchanged) if the batch holds a non-finite value."""
+    ok = jnp.all(jnp.isfinite(batch))
+    return jax.tree.map(lambda new, old: jnp.where(ok, new, old), rsnorm_update(state, batch), state)
 
 
 def rsnorm_apply(state: RSNormState, x: jax.Array, clip: float = 10.0, eps: float = 1e-8) -> jax.Array:

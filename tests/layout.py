@@ -5,8 +5,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPTS = ["flowrl", "snqf", "sac", "ppo"]
 FENCE = "# ====================== infrastructure: a learner may skip everything below this line ======================\n"
-# Below the fence, each script's own part: the resumable fields, the CPU demo command and validate_args.
-OWN_START, OWN_END = "# Fields a resumed run may change", "\ndef _flag("
+# Below the fence, each script's own part: the resumable fields, the int fields that may be 0, and validate_args.
+OWN_START, OWN_END = "RESUMABLE_CHANGES = (", "\ndef _flag("
 
 
 def split(text: str) -> tuple:

@@ -1,10 +1,10 @@
-"""Checkpoints (checkpoint.npz) of all four scripts: one identical implementation; a file that is not a checkpoint,
-truncated or damaged, with an array of another shape or dtype, a missing array or a NaN, from another script or
-another step, or a pickle crafted to run code, is refused with one line naming the problem, before anything is
-compiled and without touching any file (nothing runs: the crafted pickle's marker file never appears); the same
-through the command line, before the env is built; the CSV is cut back to the checkpoint on resume; and a run
-SIGKILLed between checkpoints, or while writing them, resumes from the last whole set with no duplicate or missing
-CSV row."""
+"""Checkpoints (one safetensors file per seed, checkpoint.safetensors) of all four scripts: one identical
+implementation; a file that is not a checkpoint, truncated or with a damaged header, with a tensor of another shape
+or dtype, a missing or an unexpected tensor or a NaN, from another script or another step, an .npz of an older
+version or a pickle crafted to run code, is refused with one line naming the problem, before anything is compiled
+and without touching any file (nothing runs: the crafted pickle's marker file never appears); the same through the
+command line, before the env is built; the CSV is cut back to the checkpoint on resume; and a run SIGKILLed between
+checkpoints, or while writing them, resumes from the last whole set with no duplicate or missing CSV row."""
 
 import csv
 import importlib
@@ -16,13 +16,14 @@ import shutil
 import subprocess
 import sys
 import textwrap
-import zipfile
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import safetensors
+import safetensors.numpy
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -38,21 +39,24 @@ OFF = dict(num_envs=4, updates_per_step=1, batch_size=16, steps_per_chunk=2, buf
 SMALL = {"flowrl": OFF, "snqf": OFF, "sac": OFF,
          "ppo": dict(num_envs=4, num_steps=2, num_minibatches=2, update_epochs=1, hidden=16, expansion=1,
                      num_eval_envs=2, eval_max_steps=6, eval_every=10_000)}  # chunks of 8 env steps
-HEAD = ".learner.params['actor']['head']['w']"  # an array every script's checkpoint holds
+HEAD = ".learner.params['actor']['head']['w']"  # a tensor every script's checkpoint holds
+FILE = "checkpoint.safetensors"
 
 
 def section(text: str) -> str:
-    return text[text.index("# Checkpoints: one .npz per seed"):text.index("# The Python loop")]
+    return text[text.index("# --- Checkpoints:"):text.index("# --- Devices")]
 
 
 def test_checkpoint_code_is_identical_in_the_four_scripts():
     texts = {name: section((ROOT / f"{name}.py").read_text()) for name in SCRIPTS}
     for name in SCRIPTS[1:]:
         assert texts[name] == texts["flowrl"], name
-    assert "pickle.load" not in texts["flowrl"] and "np.load" not in texts["flowrl"]
+    for word in ("pickle", "np.load", "zipfile", "allow_pickle"):  # safetensors reads the files; nothing unpickles
+        assert word not in texts["flowrl"].replace("a pickle", ""), word
     for name in SCRIPTS:
         source = (ROOT / f"{name}.py").read_text()
         assert "import pickle" not in source and "checkpoint.pkl\"" not in source, name
+        assert importlib.import_module(name).CHECKPOINT_FILE == FILE, name
 
 
 class Evil:
@@ -82,7 +86,7 @@ def saved(request, tmp_path_factory):
                          else np.zeros(s.shape, s.dtype), template)
     root = tmp_path_factory.mktemp(f"saved_{request.param}")
     names = [f"{request.param}__{s}__0" for s in (1, 2)]
-    paths = [root / "runs" / name / "checkpoint.npz" for name in names]
+    paths = [root / "runs" / name / FILE for name in names]
     for path in paths:
         path.parent.mkdir(parents=True)
         (path.parent / "metrics.csv").write_text("global_step,x\r\n" + "".join(f"{8 * i},{i}\r\n" for i in range(1, 6)))
@@ -90,109 +94,99 @@ def saved(request, tmp_path_factory):
     return dict(mod=mod, args=args, env=env, fns=fns, template=template, state=state, root=root, names=names)
 
 
+def read(path: Path):
+    """(header, tensors) of a checkpoint, read with safetensors itself."""
+    with safetensors.safe_open(str(path), "np") as f:
+        return json.loads(f.metadata()["header"]), {name: f.get_tensor(name) for name in f.keys()}
+
+
 def rewrite(mod, src: Path, dst: Path, change) -> None:
-    """dst = src with change(header, arrays) applied (the header's array list is not updated unless change does)."""
-    with np.load(src, allow_pickle=False) as z:
-        arrays = {name: z[name] for name in z.files}
-    header = json.loads(str(arrays.pop(mod.HEADER)))
-    change(header, arrays)
-    mod._write_npz(str(dst), {mod.HEADER: np.array(json.dumps(header)), **arrays})
+    """dst = src with change(header, tensors) applied."""
+    header, tensors = read(src)
+    change(header, tensors)
+    safetensors.numpy.save_file(tensors, str(dst), metadata={"header": json.dumps(header)})
 
 
-def entry(header, name):
-    return next(a for a in header["arrays"] if a[0] == name)
+def set_shape(header, tensors):
+    tensors[HEAD] = np.zeros((3, 3), np.float32)
 
 
-def set_shape(header, arrays, shape=(3, 3), also_header=True):
-    arrays[HEAD] = np.zeros(shape, np.float32)
-    if also_header:
-        entry(header, HEAD)[1] = list(shape)
+def set_dtype(header, tensors):
+    tensors[HEAD] = tensors[HEAD].astype(np.float64)
 
 
-def set_dtype(header, arrays):
-    arrays[HEAD] = arrays[HEAD].astype(np.float64)
-    entry(header, HEAD)[2] = "<f8"
-
-
-def drop(header, arrays):
-    del arrays[HEAD]
-    header["arrays"].remove(entry(header, HEAD))
-
-
-def nan(header, arrays):
-    arrays[HEAD] = arrays[HEAD].copy()
-    arrays[HEAD][0, 1] = np.nan
+def nan(header, tensors):
+    tensors[HEAD] = tensors[HEAD].copy()
+    tensors[HEAD][0, 1] = np.nan
 
 
 def sibling(path: Path) -> Path:
     """Seed 1's checkpoint beside seed 0's."""
-    return path.parents[1] / path.parent.name.replace("__1__", "__2__") / "checkpoint.npz"
+    return path.parents[1] / path.parent.name.replace("__1__", "__2__") / FILE
 
 
-def flip_a_data_byte(path: Path) -> None:
-    """Corrupt one byte in the middle of the largest state array (the zip's CRC-32 catches it)."""
-    with zipfile.ZipFile(path) as zf:
-        info = max((i for i in zf.infolist() if not i.filename.startswith("__")), key=lambda i: i.file_size)
+def damage_the_header(path: Path) -> None:
+    """One byte of the JSON header that safetensors reads first (after its 8-byte length) made invalid JSON."""
     data = bytearray(path.read_bytes())
-    start = info.header_offset + 30 + int.from_bytes(data[info.header_offset + 26:info.header_offset + 28], "little") \
-        + int.from_bytes(data[info.header_offset + 28:info.header_offset + 30], "little")
-    data[start + info.file_size // 2] ^= 0xFF
+    data[8] = ord("#")  # the header's opening brace
     path.write_bytes(bytes(data))
 
 
+def unknown_dtype(path: Path) -> None:
+    """The header of HEAD rewritten to a dtype that safetensors does not know (an 'object' array, say), the file's
+    length unchanged."""
+    data = path.read_bytes()
+    n = int.from_bytes(data[:8], "little")
+    header = json.loads(data[8:8 + n])
+    header[HEAD]["dtype"] = "O"
+    text = json.dumps(header).encode()
+    path.write_bytes(len(text).to_bytes(8, "little") + text + data[8 + n:])
+
+
+# safetensors reads a file's first 8 bytes as its header's length: a zip's or a pickle's is far too large
+OLD = (r"checkpoint.safetensors is not a checkpoint of {script} \(Error while deserializing header: header too large; "
+       r"an .npz or .pkl of an older version is never opened\)$")
 CASES = {
     # name: (make the bad file at `path` (seed 0's checkpoint; `good` its bytes), the error's pattern)
     "text file": (lambda m, path, good, tmp: path.write_text("global_step,wall_time\n8,1.0\n"),
-                  r"checkpoint.npz is not a checkpoint of {script} \(not an \.npz file\)$"),
+                  r"checkpoint.safetensors is not a checkpoint of {script} \(Error while deserializing header"),
     "empty file": (lambda m, path, good, tmp: path.write_bytes(b""), r"not a checkpoint of {script}"),
     "truncated": (lambda m, path, good, tmp: path.write_bytes(good[:len(good) // 2]),
-                  r"checkpoint.npz is truncated or damaged \(BadZipFile"),
-    "one byte flipped": (lambda m, path, good, tmp: flip_a_data_byte(path), r"is truncated or damaged \(.*CRC"),
+                  r"checkpoint.safetensors is not a checkpoint of {script} \(Error while deserializing header"),
+    "header damaged": (lambda m, path, good, tmp: damage_the_header(path), r"is not a checkpoint of {script} \("),
+    "a dtype safetensors does not know": (lambda m, path, good, tmp: unknown_dtype(path),
+                                          r"is not a checkpoint of {script} \(Error while deserializing header"),
     "shape changed": (lambda m, path, good, tmp: rewrite(m, path, path, set_shape),
-                      r"checkpoint.npz: {head} is float32 \(3, 3\), but {script} with the checkpoint's args expects "
-                      r"float32 \(\d+, 2\)$"),
-    "shape changed, header not": (lambda m, path, good, tmp: rewrite(
-        m, path, path, lambda h, a: set_shape(h, a, also_header=False)),
-        r"checkpoint.npz: {head} is float32 \(3, 3\), but {script} with the checkpoint's args expects"),
-    "dtype changed": (lambda m, path, good, tmp: rewrite(m, path, path, set_dtype), r"{head} is float64 \(\d+, 2\)"),
-    "array missing": (lambda m, path, good, tmp: rewrite(m, path, path, drop),
-                      r"does not hold the arrays {script} with its args expects \(missing: {head}; unexpected: none"),
+                      r"checkpoint.safetensors: {head} has shape \(3, 3\), but {script} with the checkpoint's args "
+                      r"expects \(\d+, 2\)$"),
+    "dtype changed": (lambda m, path, good, tmp: rewrite(m, path, path, set_dtype),
+                      r"checkpoint.safetensors: {head} is float64, but {script} with the checkpoint's args expects "
+                      r"float32$"),
+    "tensor missing": (lambda m, path, good, tmp: rewrite(m, path, path, lambda h, t: t.pop(HEAD)),
+                       r"checkpoint.safetensors: {head} has shape none \(absent\), but {script} with the checkpoint's "
+                       r"args expects \(\d+, 2\)$"),
+    "tensor unexpected": (lambda m, path, good, tmp: rewrite(m, path, path, lambda h, t: t.update(x=np.zeros(1))),
+                          r"checkpoint.safetensors: x has shape \(1,\), but {script} with the checkpoint's args "
+                          r"expects no such tensor$"),
     "a NaN": (lambda m, path, good, tmp: rewrite(m, path, path, nan),
-              r"checkpoint.npz: {head} holds a non-finite value \(NaN or inf\), which a run never checkpoints$"),
-    "another format": (lambda m, path, good, tmp: rewrite(m, path, path, lambda h, a: h.update(format="g1-checkpoint-9")),
-                       r"has format 'g1-checkpoint-9'; {script} reads 'g1-checkpoint-2'$"),
+              r"checkpoint.safetensors: {head} holds a non-finite value \(NaN or inf\), which a run never saves$"),
+    "another format": (lambda m, path, good, tmp: rewrite(m, path, path, lambda h, t: h.update(format="g1-checkpoint-9")),
+                       r"is a checkpoint of '{script}' in format 'g1-checkpoint-9', not of '{script}' in "
+                       r"'g1-checkpoint-3'$"),
     "run names that leave runs/": (lambda m, path, good, tmp: rewrite(
-        m, path, path, lambda h, a: h.update(run_names=["../../elsewhere", "x"])),
-        r"its header lacks or mistypes run_names \(directory names\)$"),
+        m, path, path, lambda h, t: h.update(run_names=["../../elsewhere", "x"])),
+        r"its header lacks or mistypes args, run_names \(directory names\), seed_index or global_step$"),
     "the other seed at another step": (lambda m, path, good, tmp: rewrite(m, sibling(path), sibling(path),
-                                                                           lambda h, a: h.update(global_step=16)),
-                                       r"__2__0/checkpoint.npz \(seed 1 of 2, global step 16\) is not of the run and "
-                                       r"step of .*__1__0/checkpoint.npz \(global step 24\): global_step not the same$"),
+                                                                           lambda h, t: h.update(global_step=16)),
+                                       r"__2__0/checkpoint.safetensors \(seed 1, global step 16\) is not of the run "
+                                       r"and step of .*__1__0/checkpoint.safetensors \(global step 24\): other "
+                                       r"global_step$"),
+    "an old .npz checkpoint": (lambda m, path, good, tmp: np.savez(open(path, "wb"), x=np.zeros(3)), OLD),
     "an old pickled checkpoint": (lambda m, path, good, tmp: path.write_bytes(pickle.dumps(
-        {"format": "g1-checkpoint-1", "script": f"{m.__name__}.py", "state": [np.zeros(3)]}, protocol=5)),
-        r"is a pickle \(a checkpoint.pkl of an older version\?\): unpickling can run any code the file carries, so "
-        r"{script} does not read it; resume from a checkpoint.npz$"),
+        {"format": "g1-checkpoint-1", "script": f"{m.__name__}.py", "state": [np.zeros(3)]}, protocol=5)), OLD),
     "a pickle crafted to run code": (lambda m, path, good, tmp: path.write_bytes(
-        pickle.dumps({"format": "g1-checkpoint-2", "state": Evil(tmp / "marker")}, protocol=5)), r"is a pickle"),
-    "an object array crafted to run code": (None, r"{head} is an array of Python objects, which only pickle reads; "
-                                                  r"refused$"),
+        pickle.dumps({"format": "g1-checkpoint-3", "state": Evil(tmp / "marker")}, protocol=5)), OLD),
 }
-
-
-def write_object_member(path: Path, marker: Path) -> None:
-    """Seed 0's checkpoint with HEAD's .npy replaced by an object array (numpy pickles those) whose unpickling
-    creates `marker`; the header still lists HEAD's real shape and dtype."""
-    with zipfile.ZipFile(path) as zf:
-        members = {info.filename: zf.read(info) for info in zf.infolist()}
-    evil = np.empty((1,), dtype=object)
-    evil[0] = Evil(marker)
-    with zipfile.ZipFile(path, "w") as zf:
-        for name, data in members.items():
-            if name == f"{HEAD}.npy":
-                with zf.open(name, "w") as f:
-                    np.lib.format.write_array(f, evil, allow_pickle=True)
-            else:
-                zf.writestr(name, data)
 
 
 def snapshot(root: Path) -> dict:
@@ -203,13 +197,10 @@ def snapshot(root: Path) -> dict:
 def test_bad_checkpoint_is_refused_before_compiling_and_nothing_is_written(saved, case, tmp_path, monkeypatch):
     mod, script = saved["mod"], f"{saved['mod'].__name__}.py"
     shutil.copytree(saved["root"] / "runs", tmp_path / "runs")
-    path = tmp_path / "runs" / saved["names"][0] / "checkpoint.npz"
+    path = tmp_path / "runs" / saved["names"][0] / FILE
     make, pattern = CASES[case]
     marker = tmp_path / "marker"
-    if make is None:
-        write_object_member(path, marker)
-    else:
-        make(mod, path, path.read_bytes(), tmp_path)
+    make(mod, path, path.read_bytes(), tmp_path)
     before = snapshot(tmp_path)
     monkeypatch.chdir(tmp_path)
     resumed = mod.dataclasses.replace(saved["args"], resume=str(path))
@@ -220,45 +211,42 @@ def test_bad_checkpoint_is_refused_before_compiling_and_nothing_is_written(saved
     assert "\n" not in message and str(path) in message
     assert snapshot(tmp_path) == before  # nothing written, renamed or truncated
     assert not marker.exists()  # nothing unpickled
-    _, chunk, evaluate = mod.batched(saved["fns"])
+    _, chunk, evaluate = mod.batched(saved["fns"], 1)  # what run() used: its cached functions, never called
     assert chunk._cache_size() == 0 and evaluate._cache_size() == 0  # refused before compiling
     if "crafted" in case:  # the file does run code when unpickled: the test is real
-        if make is None:
-            with np.load(path, allow_pickle=True) as z:
-                z[HEAD]
-        else:
-            pickle.loads(path.read_bytes())
+        pickle.loads(path.read_bytes())
         assert marker.exists()
 
 
 def test_missing_file_and_another_scripts_checkpoint(saved, tmp_path):
     mod = saved["mod"]
-    with pytest.raises(mod.CheckpointError, match=r"nope/checkpoint.npz: no such file$"):
-        mod.load_checkpoints(str(tmp_path / "nope" / "checkpoint.npz"), saved["template"])
-    other = importlib.import_module("ppo" if mod.__name__ == "flowrl" else "flowrl")
-    other_args = other.Args(**SMALL[other.__name__])
-    template = jax.eval_shape(other.make_train(other_args, saved["env"]).init, jax.random.PRNGKey(0))
-    path = tmp_path / "runs" / "other__1__0" / "checkpoint.npz"
+    with pytest.raises(mod.CheckpointError, match=rf"nope/{FILE}: no such file$"):
+        mod.load_checkpoints(str(tmp_path / "nope" / FILE), saved["template"])
+    # Another script's checkpoint: the same format (the scripts share this code), its own "script" and args.
+    path = tmp_path / "runs" / saved["names"][0] / FILE
     path.parent.mkdir(parents=True)
-    other.save_checkpoint(str(path), other_args, jax.tree.map(lambda s: np.zeros((1,) + s.shape, s.dtype), template),
-                          0, ["other__1__0"], 8)
-    with pytest.raises(mod.CheckpointError, match=rf"is a checkpoint of '{other.__name__}.py', not of "
-                                                  rf"'{mod.__name__}.py'$"):
+    other = "ppo.py" if mod.__name__ == "flowrl" else "flowrl.py"
+    rewrite(mod, saved["root"] / "runs" / saved["names"][0] / FILE, path, lambda h, t: h.update(script=other))
+    with pytest.raises(mod.CheckpointError, match=rf"is a checkpoint of '{other}' in format 'g1-checkpoint-3', not of "
+                                                  rf"'{mod.__name__}.py' in 'g1-checkpoint-3'$"):
         mod.load_checkpoints(str(path), saved["template"])
 
 
 def test_good_checkpoint_loads_exactly_and_opens_without_pickle(saved):
     mod = saved["mod"]
-    path = saved["root"] / "runs" / saved["names"][0] / "checkpoint.npz"
+    path = saved["root"] / "runs" / saved["names"][0] / FILE
     state, header, has_buffer = mod.load_checkpoints(str(path), saved["template"], saved["args"])
     jax.tree.map(np.testing.assert_array_equal, state, saved["state"])
     assert header["global_step"] == 24 and header["run_names"] == saved["names"] and header["seed_index"] == 0
     assert has_buffer == (mod.__name__ != "ppo")
     assert not list(path.parent.glob("*.tmp"))
-    with np.load(path, allow_pickle=False) as z:  # any numpy reads it; nothing in it needs pickle
-        assert json.loads(str(z[mod.HEADER]))["format"] == mod.CHECKPOINT_FORMAT
-        assert all(z[name].dtype != object for name in z.files)
-        np.testing.assert_array_equal(z[HEAD], np.asarray(saved["state"].learner.params["actor"]["head"]["w"][0]))
+    header, tensors = read(path)  # safetensors reads it as any safetensors file: a JSON header and raw tensors
+    assert header == mod.read_checkpoint(str(path)) and header["format"] == mod.CHECKPOINT_FORMAT == "g1-checkpoint-3"
+    assert set(header) == {"format", "script", "args", "seed_index", "run_names", "global_step"}
+    assert header["args"] == mod.dataclasses.asdict(saved["args"]) and header["script"] == f"{mod.__name__}.py"
+    np.testing.assert_array_equal(tensors[HEAD], np.asarray(saved["state"].learner.params["actor"]["head"]["w"][0]))
+    assert sorted(tensors) == sorted(name for name, _ in mod._named_leaves(saved["template"]))
+    assert read(sibling(path))[0]["seed_index"] == 1
     # Changed args are refused with the fields named; allowed changes pass.
     with pytest.raises(mod.CheckpointError, match="--hidden"):
         mod.check_checkpoints(str(path), mod.dataclasses.replace(saved["args"], hidden=32))
@@ -274,14 +262,17 @@ def test_no_buffer_and_the_scratch_row(tmp_path):
     state = jax.tree.map(lambda s: np.ones(s.shape, s.dtype), template)
     state = state._replace(buffer=state.buffer._replace(obs=state.buffer.obs.copy()))
     state.buffer.obs[0, -1, 0] = np.nan  # seed 0, the scratch row
-    path = tmp_path / "runs" / "a" / "checkpoint.npz"
+    path = tmp_path / "runs" / "a" / FILE
     path.parent.mkdir(parents=True)
-    flowrl.save_checkpoint(str(path), args, state, 0, ["a"], 8)
-    assert not any(a[0].startswith(".buffer.") for a in flowrl.read_checkpoint(str(path))["arrays"])
+    flowrl.save_checkpoints([str(path)], args, state, ["a"], 8)
+    tensors = read(path)[1]
+    assert not any(name.startswith(".buffer.") for name in tensors)
+    assert any(name.startswith(".env_state.") for name in tensors)
     loaded, _, has_buffer = flowrl.load_checkpoints(str(path), template)
     assert not has_buffer and float(jnp.abs(loaded.buffer.obs).max()) == 0.0
-    flowrl.save_checkpoint(str(path), flowrl.dataclasses.replace(args, save_buffer=True), state, 0, ["a"], 8)
-    assert flowrl.load_checkpoints(str(path), template)[2]
+    flowrl.save_checkpoints([str(path)], flowrl.dataclasses.replace(args, save_buffer=True), state, ["a"], 8)
+    loaded, _, has_buffer = flowrl.load_checkpoints(str(path), template)
+    assert has_buffer and np.isnan(loaded.buffer.obs[0, -1, 0]) and float(loaded.buffer.obs[0, 0, 0]) == 1.0
     assert flowrl._finite(".env_state.obs", np.array([np.inf]))
     assert not flowrl._finite(".buffer.obs", np.array([[np.nan], [0.0]]))  # a data row
     assert not flowrl._finite(".obs_norm.var", np.array([np.inf]))
@@ -300,9 +291,9 @@ def test_truncate_csv(tmp_path):
 # ------------------------------------------------------------------------------------ the command line
 
 def test_cli_refuses_bad_resume_in_one_line_before_building_the_env(tmp_path):
-    crafted = tmp_path / "checkpoint.npz"
+    crafted = tmp_path / FILE
     crafted.write_bytes(pickle.dumps(Evil(tmp_path / "marker"), protocol=5))
-    for path, message in ((tmp_path / "missing" / "checkpoint.npz", "no such file"), (crafted, "is a pickle")):
+    for path, message in ((tmp_path / "missing" / FILE, "no such file"), (crafted, "is never opened")):
         out = subprocess.run([sys.executable, str(ROOT / "flowrl.py"), "--resume", str(path)], capture_output=True,
                              text=True, env=cpu_env(), timeout=300, cwd=tmp_path)
         lines = [line for line in out.stderr.splitlines() if line.strip() and "warp" not in line.lower()]
@@ -331,16 +322,16 @@ DRIVER = textwrap.dedent("""
             os.kill(os.getpid(), signal.SIGKILL)
         return chunk(state)
 
-    save = mod.save_checkpoint
+    save_file = mod.safetensors.numpy.save_file
 
-    def dying_save(path, args, state, seed_index, run_names, global_step, replace=True):
-        tmp = save(path, args, state, seed_index, run_names, global_step, replace)
-        if {kill!r} == "save" and global_step == 48 and seed_index == 0:  # seed 0's written, seed 1's not
+    def dying_save(tensors, path, metadata):
+        save_file(tensors, path, metadata=metadata)
+        header = mod.json.loads(metadata["header"])
+        if {kill!r} == "save" and header["global_step"] == 48 and header["seed_index"] == 0:  # seed 1's not yet
             os.kill(os.getpid(), signal.SIGKILL)
-        return tmp
 
-    mod.batched = lambda fns, mesh=None: (init, dying_chunk, evaluate)
-    mod.save_checkpoint = dying_save
+    mod.batched = lambda fns, devices=1: (init, dying_chunk, evaluate)
+    mod.safetensors.numpy.save_file = dying_save
     mod.run(args, env, env, fns)
 """)
 
@@ -365,9 +356,10 @@ def test_killed_run_resumes_from_the_last_whole_checkpoint(name, kill, tmp_path,
 
     logged = [8, 16, 24, 32, 40, 48] if kill == "save" else [8, 16, 24, 32, 40]
     assert all(rows(d) == logged for d in run_dirs)
-    ckpt = run_dirs[0] / "checkpoint.npz"
-    assert all(mod.read_checkpoint(str(d / "checkpoint.npz"))["global_step"] == 24 for d in run_dirs)
-    assert (run_dirs[0] / "checkpoint.npz.tmp").exists() == (kill == "save")
+    ckpt = run_dirs[0] / FILE
+    assert all(mod.read_checkpoint(str(d / FILE))["global_step"] == 24 for d in run_dirs)
+    assert (run_dirs[0] / f"{FILE}.tmp").exists() == (kill == "save")
+    assert not (run_dirs[-1] / f"{FILE}.tmp").exists()
 
     monkeypatch.chdir(tmp_path)
     args = mod.Args(**{**kwargs, "resume": str(ckpt)})
@@ -378,5 +370,5 @@ def test_killed_run_resumes_from_the_last_whole_checkpoint(name, kill, tmp_path,
         assert rows(d) == list(range(8, 65, 8)), d  # no duplicate, no missing row
         # TensorBoard too: the resumed run's event file drops the killed process's points past 24
         assert len(event_files(d)) == 2 and assert_events_match_csv(d, ["charts/episodic_return", "eval/success_rate"])
-        assert mod.read_checkpoint(str(d / "checkpoint.npz"))["global_step"] == 64
-        assert not (d / "checkpoint.npz.tmp").exists()
+        assert mod.read_checkpoint(str(d / FILE))["global_step"] == 64
+        assert not (d / f"{FILE}.tmp").exists()

@@ -1,42 +1,46 @@
-"""--compile-cache: where each script's Args puts JAX's persistent compilation cache, and that use_compile_cache
-points JAX there (or leaves JAX alone for ""). That a second run then loads its programs from the cache instead of
-compiling them is checked on the real script by tests/test_flowrl.py's G1 smoke run, whose subprocesses take the
-cache directory from JAX_COMPILATION_CACHE_DIR through this default."""
+"""JAX's persistent compilation cache: each script's command line points JAX at $JAX_COMPILATION_CACHE_DIR where it
+is set ("" turns the cache off), else at ~/.cache/flowrl-g1/jax, shared by the four scripts, before anything is
+built or compiled. That a second run then loads its programs from the cache instead of compiling them is checked on
+the real script by tests/test_flowrl.py's G1 smoke run, whose subprocesses set JAX_COMPILATION_CACHE_DIR."""
 
+import importlib
+import os
+import subprocess
 import sys
 from pathlib import Path
 
-import jax
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
 
-import flowrl  # noqa: E402
-import ppo  # noqa: E402
-import sac  # noqa: E402
-import snqf  # noqa: E402
+from subprocess_env import cpu_env  # noqa: E402
 
-SCRIPTS = [flowrl, snqf, sac, ppo]
-
-
-@pytest.mark.parametrize("mod", SCRIPTS, ids=lambda m: m.__name__)
-def test_default_is_the_environment_variable_else_a_user_cache(mod, monkeypatch):
-    monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", "/somewhere/jax-cache")
-    assert mod.Args().compile_cache == "/somewhere/jax-cache"
-    monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR")
-    assert mod.Args().compile_cache == "~/.cache/flowrl-g1/jax"
-    assert "compile_cache" in mod.RESUMABLE_CHANGES  # where programs are cached changes nothing a run computes
+SCRIPTS = ["flowrl", "snqf", "sac", "ppo"]
+# The script's __main__ up to its argument checks (--num-envs 0 stops it there), then JAX's cache directory.
+PROBE = ("import runpy, sys, jax; sys.argv = ['{name}.py', '--num-envs', '0']\n"
+         "try:\n    runpy.run_path('{name}.py', run_name='__main__')\nexcept SystemExit as e:\n    code = e.code\n"
+         "print('CACHE', repr(jax.config.jax_compilation_cache_dir), 'EXIT', repr(code))")
 
 
-def test_use_compile_cache_points_jax_there_and_empty_leaves_it(tmp_path):
-    before = jax.config.jax_compilation_cache_dir
-    try:
-        flowrl.use_compile_cache("")
-        assert jax.config.jax_compilation_cache_dir == before
-        flowrl.use_compile_cache(str(tmp_path / "c"))
-        assert jax.config.jax_compilation_cache_dir == str(tmp_path / "c")
-        flowrl.use_compile_cache("~/x")
-        assert jax.config.jax_compilation_cache_dir == str(Path.home() / "x")
-    finally:
-        jax.config.update("jax_compilation_cache_dir", before)
+def cache_dir(name: str, home: Path, **env) -> str:
+    environ = {k: v for k, v in cpu_env().items() if k != "JAX_COMPILATION_CACHE_DIR"} | {"HOME": str(home)} | env
+    out = subprocess.run([sys.executable, "-c", PROBE.format(name=name)], capture_output=True, text=True, cwd=ROOT,
+                         env=environ, timeout=120)
+    line = [x for x in out.stdout.splitlines() if x.startswith("CACHE ")][-1]
+    assert "must be a positive integer" in line, line  # stopped at the argument checks, nothing built
+    return eval(line.split()[1])  # noqa: S307 - our own repr of a str
+
+
+@pytest.mark.parametrize("name", SCRIPTS)
+def test_the_cache_is_the_environment_variable_else_a_user_cache(name, tmp_path):
+    assert cache_dir(name, tmp_path) == os.path.join(str(tmp_path), ".cache", "flowrl-g1", "jax")
+    assert cache_dir(name, tmp_path, JAX_COMPILATION_CACHE_DIR=str(tmp_path / "c")) == str(tmp_path / "c")
+    assert cache_dir(name, tmp_path, JAX_COMPILATION_CACHE_DIR="~/x") == str(tmp_path / "x")
+    assert cache_dir(name, tmp_path, JAX_COMPILATION_CACHE_DIR="") == ""  # no cache
+
+
+@pytest.mark.parametrize("name", SCRIPTS)
+def test_where_programs_are_cached_is_no_argument(name):
+    mod = importlib.import_module(name)
+    assert not hasattr(mod.Args(), "compile_cache") and "compile_cache" not in mod.RESUMABLE_CHANGES

@@ -341,6 +341,9 @@ def deterministic_mse(state, n=2000):
     return float(jnp.mean(jnp.sum((action - ToyBandit.optimal_action(obs)) ** 2, -1)))
 
 
+CKPT = "checkpoint.safetensors"
+
+
 def test_toy_learns_and_logs(toy):
     assert toy["rc"] == 0
     rows = read_csv(toy["run_dir"] / "metrics.csv")
@@ -365,7 +368,7 @@ def test_toy_learns_and_logs(toy):
     for r in learning[len(learning) // 2:]:
         assert abs(float(r["weights/mean"]) - toy["args"].lam) < 0.01 * toy["args"].lam, r["weights/mean"]
     assert all(float(r["weights/max"]) <= toy["args"].weight_max for r in learning)
-    state = load_state(toy, toy["run_dir"] / "checkpoint.npz")
+    state = load_state(toy, toy["run_dir"] / CKPT)
     mse = deterministic_mse(state)
     print(f"toy deterministic-action MSE {mse:.4f} (random policy {RANDOM_POLICY_MSE:.3f})")
     assert mse < 0.05, mse
@@ -375,7 +378,7 @@ def test_toy_learns_and_logs(toy):
 def test_toy_resume_appends(toy):
     run_dir, args = toy["run_dir"], toy["args"]
     before = read_csv(run_dir / "metrics.csv")
-    ckpt = run_dir / "checkpoint.npz"
+    ckpt = run_dir / CKPT
     saved_step = flowrl.read_checkpoint(str(ckpt))["global_step"]
     resumed = flowrl.dataclasses.replace(args, total_timesteps=saved_step + 800, resume=str(ckpt))
     cwd = os.getcwd()
@@ -418,9 +421,9 @@ def test_toy_resume_with_no_tensorboard_and_track(toy, tmp_path, monkeypatch):
 
     monkeypatch.setitem(sys.modules, "wandb", types.SimpleNamespace(init=Run))
     monkeypatch.chdir(tmp_path)
-    saved_step = flowrl.read_checkpoint(str(run_dir / "checkpoint.npz"))["global_step"]
+    saved_step = flowrl.read_checkpoint(str(run_dir / CKPT))["global_step"]
     args = flowrl.dataclasses.replace(toy["args"], total_timesteps=saved_step + 800, tensorboard=False, track=True,
-                                      resume=str(run_dir / "checkpoint.npz"))
+                                      resume=str(run_dir / CKPT))
     assert flowrl.run(args, toy["env"], toy["env"], toy["fns"]) == 0
     assert event_files(run_dir) == []
     rows = read_csv(run_dir / "metrics.csv")[len(before):]
@@ -435,30 +438,54 @@ def test_toy_resume_with_no_tensorboard_and_track(toy, tmp_path, monkeypatch):
     assert "losses/qf_loss" in run.logged[0][1] and "eval/episodic_return" in run.logged[-1][1]
 
 
-def test_update_guard_keeps_params_and_reports(toy):
-    state = load_state(toy, toy["run_dir"] / "checkpoint.npz")
-    state = state._replace(buffer=state.buffer._replace(reward=jnp.full_like(state.buffer.reward, jnp.nan)))
-    _, chunk, _ = flowrl.batched(toy["fns"])
-    new, metrics = chunk(state)
-    for a, b in zip(jax.tree.leaves(state.learner), jax.tree.leaves(new.learner)):
+def test_update_guard_undoes_the_chunk_and_names_the_losses(toy):
+    """A buffer of NaN rewards: every update's TD losses are NaN, so the chunk's learner goes back to its start and
+    the chunk names them (and the networks they poisoned); the envs, the buffer and the key went on. The same state
+    with finite rewards names nothing and learns."""
+    state = load_state(toy, toy["run_dir"] / CKPT)
+    poisoned = state._replace(buffer=state.buffer._replace(reward=jnp.full_like(state.buffer.reward, jnp.nan)))
+    _, chunk, _ = flowrl.batched(toy["fns"], 1)
+    new, (metrics, nonfinite) = chunk(poisoned)
+    for a, b in zip(jax.tree.leaves(poisoned.learner), jax.tree.leaves(new.learner), strict=True):
         np.testing.assert_array_equal(a, b)
-    n = toy["args"].num_envs
-    assert int(new.error_step[0]) == (int(state.step[0]) + 1) * n  # the chunk's first update
-    assert bool(new.error["losses/qf_loss"][0]) and bool(new.error["losses/qbeta_loss"][0])
-    assert float(metrics["charts/rejected_updates"][0]) == TOY["steps_per_chunk"] * TOY["updates_per_step"]
+    named = {k for k, v in nonfinite.items() if v[0]}
+    assert {"losses/qf_loss", "losses/qbeta_loss", "params/critic", "params/qbeta"} <= named, named
+    assert set(nonfinite) == set(k for k in metrics if k.startswith(("losses/", "weights/"))) | {
+        f"params/{k}" for k in state.learner.params}
+    assert np.isnan(metrics["losses/qf_loss"][0])
     assert int(new.step[0]) == int(state.step[0]) + TOY["steps_per_chunk"]  # the envs kept stepping
+    assert not np.array_equal(new.key, poisoned.key) and int(new.buffer.ptr[0]) != int(poisoned.buffer.ptr[0])
+    clean, (metrics, nonfinite) = chunk(state)
+    assert not any(bool(v[0]) for v in nonfinite.values()) and np.isfinite(metrics["losses/qf_loss"][0])
+    assert not np.array_equal(clean.learner.params["actor"]["head"]["w"], state.learner.params["actor"]["head"]["w"])
+
+
+def test_nonfinite_observations_are_counted_and_kept_out(toy):
+    """Training envs whose observations are NaN at the chunk's start: their transitions are rejected by the buffer
+    (charts/nonfinite_transitions) and left out of RSNorm; the actions taken from them are NaN, which the env flags
+    (charts/nonfinite_env_steps) and ends the episode on. The updates, on the buffer's finite rows, stay finite."""
+    state = load_state(toy, toy["run_dir"] / CKPT)
+    state = state._replace(env_state=state.env_state._replace(obs=jnp.full_like(state.env_state.obs, jnp.nan)))
+    _, chunk, _ = flowrl.batched(toy["fns"], 1)
+    new, (metrics, nonfinite) = chunk(state)
+    n, steps = TOY["num_envs"], TOY["steps_per_chunk"]
+    assert float(metrics["charts/nonfinite_transitions"][0]) == n
+    assert float(metrics["charts/nonfinite_env_steps"][0]) == n
+    assert int(new.buffer.size[0]) == min(int(state.buffer.size[0]) + (steps - 1) * n, TOY["buffer_size"])
+    np.testing.assert_allclose(float(new.obs_norm.count[0]), float(state.obs_norm.count[0]) + (steps - 1) * n)
+    assert np.all(np.isfinite(new.obs_norm.mean)) and not any(bool(v[0]) for v in nonfinite.values())
 
 
 def test_nonfinite_stops_the_loop_and_keeps_the_checkpoint(toy, capsys):
-    payload = flowrl.read_checkpoint(str(toy["run_dir"] / "checkpoint.npz"))
-    state = load_state(toy, toy["run_dir"] / "checkpoint.npz")
+    payload = flowrl.read_checkpoint(str(toy["run_dir"] / CKPT))
+    state = load_state(toy, toy["run_dir"] / CKPT)
     # The largest finite reward: a checkpoint holding a NaN is refused, but the TD errors of this one overflow.
     reward = jnp.full_like(state.buffer.reward, np.finfo(np.float32).max)
     state = state._replace(buffer=state.buffer._replace(reward=reward))
     name = "poisoned__1__0"
-    ckpt = toy["root"] / "runs" / name / "checkpoint.npz"
+    ckpt = toy["root"] / "runs" / name / CKPT
     ckpt.parent.mkdir()
-    flowrl.save_checkpoint(str(ckpt), toy["args"], state, 0, [name], payload["global_step"])
+    flowrl.save_checkpoints([str(ckpt)], toy["args"], state, [name], payload["global_step"])
     original = ckpt.read_bytes()
     args = flowrl.dataclasses.replace(toy["args"], total_timesteps=payload["global_step"] + 800, resume=str(ckpt))
     cwd = os.getcwd()
@@ -469,8 +496,10 @@ def test_nonfinite_stops_the_loop_and_keeps_the_checkpoint(toy, capsys):
         os.chdir(cwd)
     err = capsys.readouterr().err
     assert rc == 1
-    assert "non-finite" in err and "losses/qf_loss" in err
-    assert f"global step {payload['global_step'] + TOY['num_envs']:,}" in err
+    assert "non-finite" in err and "losses/qf_loss" in err and "(seed 1)" in err
+    chunk_end = payload["global_step"] + TOY["steps_per_chunk"] * TOY["num_envs"]
+    assert f"in the chunk ending at global step {chunk_end:,}" in err
+    assert err.strip().endswith(f"Last good checkpoint: {ckpt}")
     assert ckpt.read_bytes() == original  # the last good checkpoint is kept
 
 
@@ -479,14 +508,15 @@ def test_vmap_train_two_seeds():
                        learning_starts=16, total_timesteps=48, hidden=16, expansion=1, num_eval_envs=2,
                        eval_max_steps=5)
     fns = flowrl.make_train(args, ToyBandit())
-    assert fns.warmup_steps == 4 and fns.num_chunks == 6 and fns.warmup_chunks == 2
-    state, metrics = jax.jit(jax.vmap(fns.train))(jax.random.split(jax.random.PRNGKey(0), 2))
+    assert fns.warmup_steps == 4 and fns.num_chunks == 6
+    state, metrics, nonfinite = jax.jit(jax.vmap(fns.train))(jax.random.split(jax.random.PRNGKey(0), 2))
     assert metrics["losses/qf_loss"].shape == (2, 6) and metrics["eval/episodic_return"].shape == (2,)
     assert np.all(np.isnan(metrics["losses/qf_loss"][:, 0])) and np.all(np.isfinite(metrics["losses/qf_loss"][:, 1:]))
     assert np.all(np.asarray(state.step) == 12)
     actor = state.learner.params["actor"]["head"]["w"]
     assert not np.allclose(actor[0], actor[1])  # the seeds differ
-    assert np.all(np.isfinite(metrics["losses/actor_loss"][:, 2:])) and np.all(np.asarray(state.error_step) == -1)
+    assert np.all(np.isfinite(metrics["losses/actor_loss"][:, 2:]))
+    assert nonfinite["losses/qf_loss"].shape == (2, 6) and not any(np.any(v) for v in nonfinite.values())
 
 
 # ------------------------------------------------------------------------------------ the real script on G1
@@ -516,7 +546,7 @@ def test_g1_smoke_run_and_resume(tmp_path):
     assert [d.name.split("__")[:2] for d in run_dirs] == [["flowrl", "1"]]
     rows = {d: read_csv(d / "metrics.csv") for d in run_dirs}
     for d, r in rows.items():
-        assert (d / "checkpoint.npz").exists()
+        assert (d / CKPT).exists()
         assert [int(x["global_step"]) for x in r] == [16, 32, 48]  # the first chunk is all warm-up
         assert r[-1]["losses/qf_loss"] != ""
         header = list(r[0])
@@ -536,11 +566,11 @@ def test_g1_smoke_run_and_resume(tmp_path):
     compiled = big_programs()
     assert len(compiled) >= 3, compiled
     second = subprocess.run(script + common + ["--total-timesteps", "80", "--resume",
-                                               str(run_dirs[0] / "checkpoint.npz")],
+                                               str(run_dirs[0] / CKPT)],
                             cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
     assert second.returncode == 0, second.stdout[-3000:] + second.stderr[-3000:]
     assert sorted((tmp_path / "runs").iterdir()) == run_dirs  # same run dirs, appended
     for d in run_dirs:
         assert [int(x["global_step"]) for x in read_csv(d / "metrics.csv")] == [16, 32, 48, 64, 80]
-        assert flowrl.read_checkpoint(str(d / "checkpoint.npz"))["global_step"] == 80
+        assert flowrl.read_checkpoint(str(d / CKPT))["global_step"] == 80
     assert big_programs() == compiled  # the resumed process compiled nothing new: all from the persistent cache

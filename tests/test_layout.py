@@ -14,14 +14,13 @@ sys.path.insert(0, str(ROOT))
 
 RUN_FIELDS = {"exp_name", "seed", "num_seeds", "num_devices", "impl", "total_timesteps", "steps_per_chunk",
               "iterations_per_chunk", "num_eval_envs", "eval_every", "eval_max_steps", "eval_deterministic",
-              "checkpoint_every", "save_buffer", "time_limit", "resume", "tensorboard", "track", "wandb_project_name",
-              "compile_cache"}
+              "checkpoint_every", "save_buffer", "time_limit", "resume", "tensorboard", "track", "wandb_project_name"}
 # Defined above the fence, in this order, in every script (the skeleton).
 SKELETON = ["Args", "init_params", "Batch", "Learner", "update", "RunnerState", "TrainFns", "make_train"]
-# Defined below it: the infrastructure a learner may skip.
-INFRASTRUCTURE = ["validate_args", "validate_shared_args", "nonfinite_guard", "params_guard", "guard_names",
-                  "seed_by_seed", "evaluate_episodes", "save_checkpoint", "load_checkpoints", "write_events",
-                  "batched", "over_seeds", "run"]
+# Defined below it: the infrastructure a learner may skip, which only `run` and `__main__` call.
+INFRASTRUCTURE = ["validate_args", "validate_shared_args", "save_checkpoints", "read_checkpoint", "load_checkpoints",
+                  "truncate_csv", "batched", "over_seeds", "run"]
+
 
 
 def texts() -> dict:
@@ -54,6 +53,18 @@ def test_algorithm_above_the_fence_infrastructure_below():
         assert not set(above_names) & set(below_names), name
         # The fence's notes hold the mechanics that the header leaves out.
         assert "jax.shard_map" in below and "lax.scan" in below and "Non-finite guards" in below, name
+
+
+def test_everything_make_train_calls_is_defined_above_the_fence():
+    """A reader who stops at the fence has read all that the algorithm and its loop do: every top-level name of the
+    script that make_train's body uses is defined above the fence (imports aside), and none below it."""
+    for name, text in texts().items():
+        above, below = split(text)
+        tree = ast.parse(text)
+        (make_train,) = [n for n in tree.body if isinstance(n, ast.FunctionDef) and n.name == "make_train"]
+        used = {n.id for n in ast.walk(make_train) if isinstance(n, ast.Name)}
+        assert {"init_params", "update", "RunnerState"} <= used & set(top_level_names(above)), name
+        assert not used & set(top_level_names(below)), (name, used & set(top_level_names(below)))
 
 
 def test_header_is_the_algorithm_box_then_equations_and_deviations():

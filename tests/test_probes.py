@@ -84,8 +84,8 @@ def trained(name):
         jax.random.split(jax.random.fold_in(k, 1), args.num_envs))))
     state = state._replace(env_state=reset(keys, jnp.arange(N_PROBES)))
     for _ in range(fns.num_chunks):
-        state, metrics = chunk(state)
-    assert np.all(np.asarray(state.error_step) == -1)
+        state, (metrics, nonfinite) = chunk(state)
+        assert not any(np.any(v) for v in nonfinite.values())
     return state, metrics
 
 

@@ -1,6 +1,6 @@
 """Tests for tools/render.py: the GL backend choice, a 3-step zero-action rollout drawn at 64x48 (one compiled
 step function shared by every test), the GIF writer, the command line's glue, load_policy on a tiny flowrl.py
-checkpoint written by flowrl.save_checkpoint, each script's deterministic action, load_policy's errors, and
+checkpoint written by flowrl.save_checkpoints, each script's deterministic action, load_policy's errors, and
 policy files (--export-policy): small, the same actions as their checkpoint, checked shapes; no pickle is ever
 read (a crafted one that would create a marker file is refused, and the marker never appears)."""
 
@@ -16,6 +16,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import safetensors
+import safetensors.numpy
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -166,7 +168,7 @@ TINY = dict(hidden=16, expansion=2, actor_blocks=1, critic_blocks=1)
 
 @pytest.fixture(scope="module")
 def tiny_checkpoint(env, tmp_path_factory):
-    """A flowrl.py checkpoint written by flowrl.save_checkpoint from a RunnerState of a tiny config: the template
+    """A flowrl.py checkpoint written by flowrl.save_checkpoints from a RunnerState of a tiny config: the template
     from eval_shape of make_train(args, env).init (nothing compiled; render caches it for load_policy), zeros,
     real parameters and a non-trivial normaliser."""
     args = flowrl.Args(num_envs=2, buffer_size=8, batch_size=4, value_blocks=1, save_buffer=False, **TINY)
@@ -176,8 +178,8 @@ def tiny_checkpoint(env, tmp_path_factory):
     obs_norm = simba.RSNormState(mean=jnp.full(env.observation_size, 0.1), var=jnp.full(env.observation_size, 4.0),
                                  count=jnp.float32(100.0))
     state = state._replace(learner=state.learner._replace(params=params), obs_norm=obs_norm)
-    path = tmp_path_factory.mktemp("run") / "checkpoint.npz"
-    flowrl.save_checkpoint(str(path), args, jax.tree.map(lambda x: np.asarray(x)[None], state), 0, ["run"], 0)
+    path = tmp_path_factory.mktemp("run") / "checkpoint.safetensors"
+    flowrl.save_checkpoints([str(path)], args, jax.tree.map(lambda x: np.asarray(x)[None], state), ["run"], 0)
     return path, params, obs_norm
 
 
@@ -223,16 +225,19 @@ class Evil:
         return open, (self.marker, "w")
 
 
+def read(path):
+    """(header, tensors) of a checkpoint or a policy file, read with safetensors itself (no pickle inside)."""
+    with safetensors.safe_open(str(path), "np") as f:
+        return json.loads(f.metadata()["header"]), {name: f.get_tensor(name) for name in f.keys()}
+
+
 def rewrite(src, dst, change=None, **header_changes):
-    """dst = the .npz src with change(arrays) applied and header fields replaced (None: removed)."""
-    with np.load(src, allow_pickle=False) as z:
-        arrays = {name: z[name] for name in z.files}
-    header = json.loads(str(arrays.pop(render.HEADER)))
-    header.update(header_changes)
-    header = {k: v for k, v in header.items() if v is not None}
+    """dst = src with change(tensors) applied and header fields replaced (None: removed)."""
+    header, tensors = read(src)
+    header = {k: v for k, v in {**header, **header_changes}.items() if v is not None}
     if change:
-        change(arrays)
-    flowrl._write_npz(str(dst), {render.HEADER: np.array(json.dumps(header)), **arrays})
+        change(tensors)
+    safetensors.numpy.save_file(tensors, str(dst), metadata={"header": json.dumps(header)})
     return dst
 
 
@@ -241,34 +246,39 @@ HEAD = ".learner.params['actor']['head']['w']"
 
 def test_formats_agree_with_the_scripts():
     for mod in (flowrl, snqf, sac, ppo):
-        assert (render.CHECKPOINT_FORMAT, render.HEADER) == (mod.CHECKPOINT_FORMAT, mod.HEADER), mod.__name__
+        assert render.CHECKPOINT_FORMAT == mod.CHECKPOINT_FORMAT == "g1-checkpoint-3", mod.__name__
 
 
 def test_load_policy_errors(tmp_path, env, tiny_checkpoint):
-    junk = tmp_path / "junk.npz"
+    junk = tmp_path / "junk.safetensors"
     junk.write_bytes(b"not a checkpoint")
-    with pytest.raises(ValueError, match=r"junk.npz is not a checkpoint.npz of flowrl.py.* \(not an .npz file\)"):
+    with pytest.raises(ValueError, match=r"junk.safetensors is not a checkpoint of flowrl.py.*, or is truncated or "
+                                         r"damaged \(SafetensorError"):
         render.load_policy(junk, env)
     marker = tmp_path / "marker"
     for name, obj in (("old.pkl", {"script": "flowrl.py", "args": {}, "state": []}), ("evil.npz", Evil(marker))):
         (tmp_path / name).write_bytes(pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL))
-        with pytest.raises(ValueError, match=rf"{name} is a pickle .*render.py does not read it"):
+        with pytest.raises(ValueError, match=rf"{name} is a pickle or an .npz .*render.py does not read it"):
             render.load_policy(tmp_path / name, env)
     assert not marker.exists()
-    np.savez(tmp_path / "plain.npz", weights=np.zeros(3))
-    with pytest.raises(ValueError, match="plain.npz is not a checkpoint.*an .npz without __header__"):
+    np.savez(tmp_path / "plain.npz", weights=np.zeros(3))  # a policy file of an older version: an .npz
+    with pytest.raises(ValueError, match="plain.npz is a pickle or an .npz"):
         render.load_policy(tmp_path / "plain.npz", env)
+    safetensors.numpy.save_file({"weights": np.zeros(3)}, str(tmp_path / "plain.safetensors"))
+    with pytest.raises(ValueError, match="plain.safetensors is not a checkpoint.*a safetensors file without a header"):
+        render.load_policy(tmp_path / "plain.safetensors", env)
     with pytest.raises(ValueError, match="'dqn.py'"):
-        render.load_policy(rewrite(tiny_checkpoint[0], tmp_path / "other.npz", script="dqn.py"), env)
-    short = rewrite(tiny_checkpoint[0], tmp_path / "short.npz", lambda a: a.pop(HEAD))
-    with pytest.raises(ValueError, match="short.npz is damaged"):  # the header still lists it
+        render.load_policy(rewrite(tiny_checkpoint[0], tmp_path / "other.safetensors", script="dqn.py"), env)
+    short = rewrite(tiny_checkpoint[0], tmp_path / "short.safetensors", lambda a: a.pop(HEAD))
+    with pytest.raises(ValueError, match=rf"short.safetensors does not hold the tensors flowrl.py with its args has "
+                                         rf"\(missing: {re.escape(HEAD)}"):
         render.load_policy(short, env)
 
     def nan(arrays):
         arrays[HEAD] = arrays[HEAD].copy()
         arrays[HEAD][0, 0] = np.nan
-    with pytest.raises(ValueError, match=rf"nan.npz: {re.escape(HEAD)} holds a non-finite value"):
-        render.load_policy(rewrite(tiny_checkpoint[0], tmp_path / "nan.npz", nan), env)
+    with pytest.raises(ValueError, match=rf"nan.safetensors: {re.escape(HEAD)} holds a non-finite value"):
+        render.load_policy(rewrite(tiny_checkpoint[0], tmp_path / "nan.safetensors", nan), env)
 
 
 # ------------------------------------------------------------------------------------------------ policy files
@@ -276,15 +286,9 @@ def test_load_policy_errors(tmp_path, env, tiny_checkpoint):
 @pytest.fixture(scope="module")
 def tiny_policy(env, tiny_checkpoint, tmp_path_factory):
     """The policy file of tiny_checkpoint (export_policy; the template is cached, nothing compiled)."""
-    path = tmp_path_factory.mktemp("share") / "policy.npz"
+    path = tmp_path_factory.mktemp("share") / "policy.safetensors"
     written = render.export_policy(tiny_checkpoint[0], path, env)
     return path, written
-
-
-def read_npz(path):
-    with np.load(path, allow_pickle=False) as z:  # any numpy reads it: no pickle inside
-        arrays = {name: z[name] for name in z.files}
-    return json.loads(str(arrays.pop(render.HEADER))), arrays
 
 
 def test_export_policy(env, tiny_checkpoint, tiny_policy):
@@ -292,14 +296,14 @@ def test_export_policy(env, tiny_checkpoint, tiny_policy):
     path, written = tiny_policy
     assert path.stat().st_size * 20 < ckpt.stat().st_size, (path.stat().st_size, ckpt.stat().st_size)
     assert not Path(f"{path}.tmp").exists()
-    header, arrays = read_npz(path)
-    saved, _ = read_npz(ckpt)
-    assert header["format"] == "g1-policy-2" and header["script"] == "flowrl.py" and header == written
+    header, arrays = read(path)
+    saved, _ = read(ckpt)
+    assert header["format"] == "g1-policy-3" and header["script"] == "flowrl.py" and header == written
+    assert set(header) == {"format", "script", "args", "global_step", "run_name"}
     assert header["args"] == saved["args"] and header["global_step"] == 0 and header["run_name"] == "run"
     actor = {render.ACTOR + jax.tree_util.keystr(k): np.asarray(x)
              for k, x in jax.tree_util.tree_flatten_with_path(params["actor"])[0]}
     assert set(arrays) == set(actor) | {".obs_norm.mean", ".obs_norm.var", ".obs_norm.count"}
-    assert [a[0] for a in header["arrays"]] == list(arrays)
     for name, x in actor.items():
         np.testing.assert_array_equal(arrays[name], x)
     np.testing.assert_array_equal(arrays[".obs_norm.var"], obs_norm.var)
@@ -315,46 +319,44 @@ def test_export_policy(env, tiny_checkpoint, tiny_policy):
 
 
 def test_export_policy_errors(tmp_path, env, tiny_checkpoint, tiny_policy):
-    junk = tmp_path / "junk.npz"
+    junk = tmp_path / "junk.safetensors"
     junk.write_bytes(b"not a checkpoint")
-    with pytest.raises(ValueError, match="junk.npz is not a checkpoint"):
-        render.export_policy(junk, tmp_path / "out.npz", env)
+    with pytest.raises(ValueError, match="junk.safetensors is not a checkpoint"):
+        render.export_policy(junk, tmp_path / "out.safetensors", env)
     marker = tmp_path / "marker"
     (tmp_path / "evil.pkl").write_bytes(pickle.dumps(Evil(marker)))
     with pytest.raises(ValueError, match="evil.pkl is a pickle"):
-        render.export_policy(tmp_path / "evil.pkl", tmp_path / "out.npz", env)
+        render.export_policy(tmp_path / "evil.pkl", tmp_path / "out.safetensors", env)
     assert not marker.exists()
     with pytest.raises(ValueError, match="is a policy file already"):
-        render.export_policy(tiny_policy[0], tmp_path / "out.npz", env)
+        render.export_policy(tiny_policy[0], tmp_path / "out.safetensors", env)
     with pytest.raises(ValueError, match="is the checkpoint itself"):
         render.export_policy(tiny_checkpoint[0], tiny_checkpoint[0], env)
-    assert not (tmp_path / "out.npz").exists()
+    assert not (tmp_path / "out.safetensors").exists()
 
 
 def test_policy_file_errors(tmp_path, env, tiny_policy):
     def load(change=None, **header_changes):
-        return render.load_policy(rewrite(tiny_policy[0], tmp_path / "bad.npz", change, **header_changes), env)
+        return render.load_policy(rewrite(tiny_policy[0], tmp_path / "bad.safetensors", change, **header_changes), env)
 
     def put(name, value):
         return lambda arrays: arrays.__setitem__(name, value)
 
-    with pytest.raises(ValueError, match=rf"bad.npz: {re.escape(HEAD)} is float32 \(3, 3\), but flowrl.py"):
+    with pytest.raises(ValueError, match=rf"bad.safetensors: {re.escape(HEAD)} has shape \(3, 3\), but flowrl.py"):
         load(put(HEAD, np.zeros((3, 3), np.float32)))
-    with pytest.raises(ValueError, match=r"bad.npz: .obs_norm.mean is float32 \(5,\)"):
+    with pytest.raises(ValueError, match=r"bad.safetensors: .obs_norm.mean has shape \(5,\)"):
         load(put(".obs_norm.mean", np.zeros(5, np.float32)))
-    with pytest.raises(ValueError, match=r"bad.npz: .obs_norm.mean is float64"):
+    with pytest.raises(ValueError, match=r"bad.safetensors: .obs_norm.mean is float64, but flowrl.py"):
         load(put(".obs_norm.mean", np.zeros(render.OBS_SIZE, np.float64)))
-    with pytest.raises(ValueError, match=r"bad.npz: .obs_norm.var holds a non-finite value"):
+    with pytest.raises(ValueError, match=r"bad.safetensors: .obs_norm.var holds a non-finite value"):
         load(put(".obs_norm.var", np.full(render.OBS_SIZE, np.inf, np.float32)))
-    header, _ = read_npz(tiny_policy[0])
-    listed = [a for a in header["arrays"] if a[0] != ".learner.params['actor']['proj']['b']"]
-    with pytest.raises(ValueError, match=r"does not hold the arrays flowrl.py with its args has \(missing: "
+    with pytest.raises(ValueError, match=r"does not hold the tensors flowrl.py with its args has \(missing: "
                                          r".learner.params\['actor'\]\['proj'\]\['b'\]"):
-        load(lambda a: a.pop(".learner.params['actor']['proj']['b']"), arrays=listed)
+        load(lambda a: a.pop(".learner.params['actor']['proj']['b']"))
     with pytest.raises(ValueError, match=r"unexpected: extra"):
-        load(put("extra", np.zeros(1)), arrays=header["arrays"] + [["extra", [1], "<f8"]])
-    with pytest.raises(ValueError, match="policy file without its 'args' and 'arrays'"):
-        load(arrays=None)
+        load(put("extra", np.zeros(1)))
+    with pytest.raises(ValueError, match="policy file without its 'args'"):
+        load(args=None)
     with pytest.raises(ValueError, match="'dqn.py'"):
         load(script="dqn.py")
     with pytest.raises(ValueError, match=r"format 'g1-policy-1'; render.py reads"):
@@ -363,12 +365,12 @@ def test_policy_file_errors(tmp_path, env, tiny_policy):
 
 def test_command_line_export(tmp_path, env, tiny_checkpoint, monkeypatch, capsys):
     monkeypatch.setattr(render, "make_env", lambda: env)
-    out = tmp_path / "cli_policy.npz"
+    out = tmp_path / "cli_policy.safetensors"
     assert render.main(["--export-policy", str(out), str(tiny_checkpoint[0])]) == 0
     printed = capsys.readouterr().out
     assert str(out) in printed and " MB)" in printed and "flowrl.py" in printed and "global step 0" in printed
-    assert read_npz(out)[0]["format"] == "g1-policy-2"
-    assert render.main(["--export-policy", str(out), str(tmp_path / "missing.npz")]) == 1
+    assert read(out)[0]["format"] == "g1-policy-3"
+    assert render.main(["--export-policy", str(out), str(tmp_path / "missing.safetensors")]) == 1
     (tmp_path / "evil.pkl").write_bytes(pickle.dumps(Evil(tmp_path / "marker")))
     assert render.main([str(tmp_path / "evil.pkl")]) == 1  # refused before the env is built
     assert "is a pickle" in capsys.readouterr().err and not (tmp_path / "marker").exists()

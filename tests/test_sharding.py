@@ -1,4 +1,5 @@
-"""--num-devices: the seed axis split over several devices (jax.shard_map over a "seeds" mesh).
+"""--num-devices: the seed axis split over several devices (jax.shard_map over a "seeds" mesh); --num-seeds must be
+a multiple of it (one seed's envs are not split over devices).
 
 XLA fixes the number of CPU devices when JAX starts, so the check runs in a subprocess with
 XLA_FLAGS=--xla_force_host_platform_device_count=4: for each script, the toy environment trained with
@@ -41,12 +42,12 @@ def one_vs_four(mod, fns, args, keys):
     """3 chunks and an evaluation on 1 and on 4 devices -> (largest differences, 4-device state, its chunk)."""
     res = {}
     for devices in (1, 4):
-        mesh = mod.seed_mesh(dataclasses.replace(args, num_devices=devices))
-        init, chunk, evaluate = mod.batched(fns, mesh)
+        init, chunk, evaluate = mod.batched(fns, devices)
         state = init(keys)
         for _ in range(3):
-            state, metrics = chunk(state)
-        ev = evaluate(state, mod.place_seeds(keys, mesh))
+            state, (metrics, nonfinite) = chunk(state)
+            assert not any(np.any(v) for v in nonfinite.values())
+        ev = evaluate(state, keys)
         res[devices] = (jax.device_get(jax.tree.leaves(params_of(state))), jax.device_get(metrics),
                         jax.device_get(ev), state, chunk)
     (p1, m1, e1, _, _), (p4, m4, e4, state4, chunk4) = res[1], res[4]
@@ -86,23 +87,12 @@ for name in NAMES:
                 csv_err = max(csv_err, abs(float(a[k]) - float(b[k])))
     out[name] = dict(**errors, csv_err=csv_err, shards=shards4, shape=list(leaf.shape), all_leaves_split=split4,
                      runs=[len(r) for r in rows[4]])
-# One seed: the envs split over 4 devices ("envs" mesh), the rest replicated.
-for name in NAMES:
-    mod = importlib.import_module(name)
-    args = mod.Args(num_seeds=1, hidden=16, expansion=1, num_eval_envs=2, eval_max_steps=12,
-                    **SMALL["ppo" if name == "ppo" else "off"])
-    fns = mod.make_train(args, ToyBandit(episode_length=6))
-    errors, state, chunk = one_vs_four(mod, fns, args, jax.vmap(jax.random.PRNGKey)(jnp.arange(1)))
-    env_split = all(len(x.addressable_shards) == 4 and
-                    all(sh.data.shape[1] == x.shape[1] // 4 for sh in x.addressable_shards)
-                    for x in jax.tree.leaves(state.env_state))
-    out[name + "_envs"] = dict(**errors, env_split=env_split, compiles=chunk._cache_size(),
-                               mesh=list(mod.seed_mesh(dataclasses.replace(args, num_devices=4)).axis_names))
-try:
-    mod.validate_args(mod.Args(num_seeds=3, num_devices=4))
-    out["multiple_error"] = None
-except ValueError as e:
-    out["multiple_error"] = str(e)
+for seeds in (3, 1):
+    try:
+        mod.validate_args(mod.Args(num_seeds=seeds, num_devices=4))
+        out[f"multiple_error_{seeds}"] = None
+    except ValueError as e:
+        out[f"multiple_error_{seeds}"] = str(e)
 print("RESULT " + json.dumps(out))
 '''
 
@@ -146,17 +136,9 @@ def test_each_device_holds_one_seed(sharded, name):
         assert shape[0] == 1 and list(shape[1:]) == r["shape"][1:], (shape, r["shape"])
 
 
-@pytest.mark.parametrize("name", SCRIPTS)
-def test_one_seed_splits_its_envs(sharded, name):
-    r = sharded[name + "_envs"]
-    assert r["mesh"] == ["envs"], r
-    assert r["env_split"], r  # every env_state array holds a quarter of the envs on each device
-    assert r["compiles"] == 1, r  # the returned state keeps the input's sharding: no recompilation
-    assert r["param_err"] < 1e-5 and r["metric_err"] < 1e-4 and r["eval_err"] < 1e-5, r
-
-
 def test_num_devices_is_validated(sharded):
-    assert "--num-seeds (3) must be a multiple of the number of devices (4)" in sharded["multiple_error"]
+    assert "--num-seeds (3) must be a multiple of the number of devices (4)" in sharded["multiple_error_3"]
+    assert "--num-seeds (1) must be a multiple of the number of devices (4)" in sharded["multiple_error_1"]
     import flowrl
     with pytest.raises(ValueError, match="--num-devices must lie in"):
         flowrl.validate_args(flowrl.Args(num_devices=64))

@@ -57,7 +57,8 @@ def test_two_seeds_with_a_shared_buffer_match_each_seed_alone(name):
             k = keys[i] if num_seeds == 2 else keys[i:i + 1]
             state = init(k)
             for _ in range(3):
-                state, metrics = chunk(state)
+                state, (metrics, nonfinite) = chunk(state)
+                assert not any(np.any(v) for v in nonfinite.values())
             # The seed axis stays on every leaf between calls, the shared buffer included.
             assert state.env_state.data.scratch.shared.shape == (num_seeds, 4)
             np.testing.assert_array_equal(state.env_state.data.scratch.shared[-1], np.arange(4.0))

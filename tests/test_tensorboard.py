@@ -1,98 +1,81 @@
-"""TensorBoard event files and --track (Weights & Biases) of all four scripts: one identical, dependency-free
-writer (TFRecord framing, CRC-32C, hand-encoded Event protobufs) whose files TensorBoard's own reader decodes,
-values, steps and restarts included; --track without wandb installed refused in one line before anything is
-compiled. The toy runs of tests/test_flowrl.py and tests/test_ppo.py check the files against metrics.csv."""
+"""TensorBoard event files and --track (Weights & Biases) of all four scripts: the event files come from
+tensorboardX (no hand-written writer is left), TensorBoard's own reader reads them back as exactly metrics.csv's
+values, and a resumed run's event file makes that reader drop the points a stopped process logged past the
+checkpoint, as the CSV drops their rows; --track without wandb installed is refused in one line before anything is
+compiled. The toy runs of tests/test_flowrl.py and tests/test_ppo.py check their event files against metrics.csv too."""
 
+import csv
+import dataclasses
 import importlib
-import random
+import shutil
 import subprocess
 import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 
-import flowrl  # noqa: E402
-from event_files import read_events  # noqa: E402
+from event_files import assert_events_match_csv, event_files, read_events  # noqa: E402
 from subprocess_env import cpu_env  # noqa: E402
 from toy_env import ToyBandit  # noqa: E402
 
 SCRIPTS = ["flowrl", "snqf", "sac", "ppo"]
+OFF = dict(num_envs=4, updates_per_step=1, batch_size=16, steps_per_chunk=2, buffer_size=256, learning_starts=16,
+           hidden=16, expansion=1, num_eval_envs=2, eval_max_steps=6, eval_every=16, checkpoint_every=10**6)
 
 
-def between(text: str, start: str, end: str) -> str:
-    i = text.index(start)
-    return text[i:text.index(end, i)]
+@pytest.mark.parametrize("name", SCRIPTS)
+def test_the_scripts_log_through_tensorboardx(name):
+    text = (ROOT / f"{name}.py").read_text()
+    assert "\nimport tensorboardX\n" in text and "tensorboardX.SummaryWriter(" in text
+    for handmade in ("crc32c", "_varint", "struct.pack", "tfevents."):  # TFRecord framing, protobuf encoding
+        assert handmade not in text, handmade
+    assert "\nimport wandb" not in text and "tensorboard import" not in text  # wandb only under --track
+    assert {"tensorboard", "track", "wandb_project_name"} <= set(importlib.import_module(name).RESUMABLE_CHANGES)
 
 
-def test_writer_and_logging_are_identical_in_the_four_scripts():
-    texts = {name: (ROOT / f"{name}.py").read_text() for name in SCRIPTS}
-    writer = {name: between(t, "# TensorBoard event files", "# The Python loop") for name, t in texts.items()}
-    logging = {name: between(t, "    csv_paths = [", "        last_return = np.where(") for name, t in texts.items()}
-    assert "def write_events(" in writer["flowrl"] and "if args.tensorboard:" in logging["flowrl"]
-    for name in SCRIPTS[1:]:
-        assert writer[name] == writer["flowrl"], name
-        assert logging[name] == logging["flowrl"], name
-        assert {"tensorboard", "track", "wandb_project_name"} <= set(importlib.import_module(name).RESUMABLE_CHANGES)
-    for name, text in texts.items():  # wandb is imported only under --track, never at the top
-        assert "\nimport wandb" not in text and "tensorboard import" not in text, name
+def rows(run_dir):
+    with open(run_dir / "metrics.csv", newline="") as f:
+        return list(csv.DictReader(f))
 
 
-def test_crc32c_known_answers():
-    from tensorboard.compat.tensorflow_stub.pywrap_tensorflow import crc32c as reference
+def test_events_hold_the_csv_and_a_resume_drops_the_points_past_its_checkpoint(tmp_path, monkeypatch):
+    """A run to step 24 (its checkpoint there), resumed to 48 (rows and points 32-48), then stopped before its last
+    checkpoint (the one at 24 put back, as after a kill): resumed again from 24, it logs 32-48 anew, so the CSV
+    drops the rows and TensorBoard's reader, from the new file's restart marker, the points of the stopped run."""
+    import flowrl
 
-    assert flowrl.crc32c(b"123456789") == 0xE3069283  # the CRC-32C check value
-    assert flowrl.crc32c(b"") == 0 and flowrl.crc32c(bytes(32)) == 0x8A9136AA  # RFC 3720 B.4
-    rng = random.Random(0)
-    for n in (1, 7, 64, 1000):
-        data = bytes(rng.randrange(256) for _ in range(n))
-        assert flowrl.crc32c(data) == reference(data), n
+    env = ToyBandit(episode_length=6)
+    args = flowrl.Args(total_timesteps=24, **OFF)
+    fns = flowrl.make_train(args, env)
+    monkeypatch.chdir(tmp_path)
+    assert flowrl.run(args, env, env, fns) == 0
+    (run_dir,) = (tmp_path / "runs").iterdir()
+    ckpt = run_dir / flowrl.CHECKPOINT_FILE
+    shutil.copy(ckpt, tmp_path / "at_24")
+    resumed = dataclasses.replace(args, total_timesteps=48, resume=str(ckpt))
+    time.sleep(1.1)  # a new event file per process, named by the second it starts in
+    assert flowrl.run(resumed, env, env, fns) == 0
+    stopped = {(tag, step): wall for tag, step, wall, _ in read_events(run_dir)}
+    assert [int(r["global_step"]) for r in rows(run_dir)] == [8, 16, 24, 32, 40, 48]
+    assert_events_match_csv(run_dir, ["charts/episodic_return", "losses/qf_loss", "eval/episodic_return"])
 
-
-def test_events_decode_with_tensorboard(tmp_path):
-    from tensorboard.backend.event_processing.event_file_loader import EventFileLoader
-
-    path = tmp_path / "events.out.tfevents.1.host"
-    flowrl.write_events(str(path), 16, 100.25, {"losses/qf_loss": 0.1, "charts/SPS": float("nan"),
-                                                "eval/success_rate": float("inf"), "big": 1e39, "neg": -2.5})
-    flowrl.write_events(str(path), 2**40, 101.5, {"losses/qf_loss": 3.0})
-    events = list(EventFileLoader(str(path)).Load())  # checks every CRC
-    assert [e.WhichOneof("what") for e in events] == ["file_version", "session_log", "summary", "summary"]
-    assert events[0].file_version == "brain.Event:2" and events[0].wall_time == 100.25
-    assert events[1].session_log.status == events[1].session_log.START and events[1].step == 1
-    assert [e.step for e in events[2:]] == [16, 2**40] and [e.wall_time for e in events[2:]] == [100.25, 101.5]
-    assert [v.tag for v in events[2].summary.value] == ["losses/qf_loss", "neg"]  # NaN, inf, beyond float32: left out
-    assert sorted(read_events(tmp_path)) == [("losses/qf_loss", 16, 100.25, float(np.float32(0.1))),
-                                             ("losses/qf_loss", 2**40, 101.5, 3.0), ("neg", 16, 100.25, -2.5)]
-    raw = path.read_bytes()
-    path.write_bytes(raw[:-5] + bytes([raw[-5] ^ 1]) + raw[-4:])  # one bit of the last record's data
-    assert len(list(EventFileLoader(str(path)).Load())) == 3  # its data CRC fails: the reader stops before it
-
-
-def test_a_resumed_runs_file_supersedes_the_points_past_its_checkpoint(tmp_path):
-    """A process logged steps 10..50 and stopped; resumed from its checkpoint at 30, a new file (started at 30)
-    logs 40..60: TensorBoard shows 10..30 from the first file, 40..60 from the second, as metrics.csv keeps them."""
-    from tensorboard.backend.event_processing import plugin_event_accumulator
-
-    first, second = tmp_path / "events.out.tfevents.1700000000.h", tmp_path / "events.out.tfevents.1700000100.h"
-    for step in (10, 20, 30, 40, 50):
-        flowrl.write_events(str(first), step, step, {"a": step, **({"eval/b": -step} if step % 20 == 10 else {})})
-    for step in (40, 50, 60):
-        flowrl.write_events(str(second), step, step, {"a": step + 0.5, **({"eval/b": -step} if step == 50 else {})},
-                            start_step=30)
-    expected = [("a", 10, 10, 10.0), ("a", 20, 20, 20.0), ("a", 30, 30, 30.0), ("a", 40, 40, 40.5),
-                ("a", 50, 50, 50.5), ("a", 60, 60, 60.5), ("eval/b", 10, 10, -10.0), ("eval/b", 30, 30, -30.0),
-                ("eval/b", 50, 50, -50.0)]
-    assert sorted(read_events(tmp_path)) == expected
-    acc = plugin_event_accumulator.EventAccumulator(str(tmp_path))  # the reader of TensorBoard's legacy server
-    acc.Reload()
-    assert [(e.step, e.tensor_proto.float_val[0]) for e in acc.Tensors("a")] == [(s, v) for _, s, _, v in expected[:6]]
-    assert [e.step for e in acc.Tensors("eval/b")] == [10, 30, 50]
+    shutil.copy(tmp_path / "at_24", ckpt)  # the stopped run's checkpoint at 48 is lost
+    time.sleep(1.1)
+    assert flowrl.run(resumed, env, env, fns) == 0
+    assert len(event_files(run_dir)) == 3
+    csv_rows = rows(run_dir)
+    assert [int(r["global_step"]) for r in csv_rows] == [8, 16, 24, 32, 40, 48]
+    # Exactly the CSV's points, none twice: the stopped run's points past 24 are dropped, not read beside the new.
+    n = assert_events_match_csv(run_dir, ["charts/episodic_return", "losses/qf_loss", "eval/episodic_return"])
+    assert n > 10 * len(csv_rows)
+    now = {(tag, step): wall for tag, step, wall, _ in read_events(run_dir)}
+    assert now.keys() == stopped.keys()
+    assert all((now[k] == stopped[k]) == (k[1] <= 24) for k in now)  # points past 24: the last run's (wall times)
 
 
 @pytest.mark.parametrize("name", SCRIPTS)

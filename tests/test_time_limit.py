@@ -42,10 +42,10 @@ def test_time_limit_stops_cleanly_and_resume_finishes(name, tmp_path, monkeypatc
     # One chunk, then the stop: evaluated and checkpointed although neither cadence was due.
     assert len(rows) == 1 and 0 < chunk_steps < args.total_timesteps
     assert rows[0]["eval/episodic_return"] != "" and float(rows[0]["eval/episodic_length"]) > 0
-    ckpt = run_dir / "checkpoint.npz"
+    ckpt = run_dir / mod.CHECKPOINT_FILE
     assert mod.read_checkpoint(str(ckpt))["global_step"] == chunk_steps
     assert f"--time-limit of 60 s reached at global step {chunk_steps:,} of {args.total_timesteps:,}" in out
-    assert f"continue with --resume {os.path.join('runs', run_dir.name, 'checkpoint.npz')}" in out
+    assert f"continue with --resume {os.path.join('runs', run_dir.name, 'checkpoint.safetensors')}" in out
 
     # time_limit may change on resume; without a limit the run finishes.
     resumed = dataclasses.replace(args, time_limit=0.0, resume=str(ckpt))
@@ -59,5 +59,5 @@ def test_time_limit_stops_cleanly_and_resume_finishes(name, tmp_path, monkeypatc
 def test_time_limit_is_validated(name):
     mod = importlib.import_module(name)
     for bad in (-1.0, float("inf"), float("nan")):
-        with pytest.raises(ValueError, match="--time-limit must be a finite number of seconds >= 0"):
+        with pytest.raises(ValueError, match=r"--time-limit must be finite seconds >= 0 \(0: none\)"):
             mod.validate_args(mod.Args(time_limit=bad))

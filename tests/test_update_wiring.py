@@ -234,59 +234,46 @@ def test_policy_frequency_schedule_of_a_chunk(name, monkeypatch):
     assert all(c[3] for c in calls)  # the critic on every update
 
 
-class _Learner(NamedTuple):
-    params: dict
-    opt_state: dict
+GUARD = dict(hidden=8, expansion=1, critic_blocks=1, actor_blocks=1, num_envs=4, batch_size=8, buffer_size=64,
+             learning_starts=8, total_timesteps=64, num_eval_envs=1, updates_per_step=1, steps_per_chunk=1,
+             policy_frequency=1)  # one update per chunk: the first chunk's is the warm-up's, the second learns
 
 
-class _State(NamedTuple):
-    learner: _Learner
-    step: jax.Array
-    error_step: jax.Array
-    error: dict
-
-
-@pytest.mark.parametrize("name", ["flowrl", "snqf", "sac", "ppo"])
-def test_params_guard_restores_the_chunk_start_learner(name):
-    """params_guard keeps a chunk's learner only if every update's keep flag holds and every parameter is finite;
-    otherwise the learner goes back to the one the chunk started with (parameters and optimiser state). A
-    non-finite parameter of a kept chunk is recorded: at the chunk's last global step if nothing was recorded
-    yet, else added to the earlier record. A chunk that is not kept (one with a non-finite loss, which
-    nonfinite_guard recorded) is undone without a record of its parameters."""
+@pytest.mark.parametrize("name", ["flowrl", "snqf", "sac"])
+def test_chunk_guard_undoes_a_chunk_that_ends_with_a_non_finite_parameter(name, monkeypatch):
+    """The chunk's guard, once per chunk: an update whose losses are finite can still step a parameter to NaN; the
+    chunk that ends so is undone as a whole (parameters, targets and Adam state back to the chunk's start) and names
+    the network (params/actor) and no loss. In the warm-up, whose updates are undone anyway, nothing is named. The
+    same chunk with the script's own update keeps its learner."""
     mod = importlib.import_module(name)
-    args = mod.Args(num_envs=4)
-    start = _Learner({"actor": {"w": jnp.zeros(3)}, "critic": jnp.zeros(2)}, {"mu": jnp.zeros(5)})
-    end = _Learner({"actor": {"w": jnp.ones(3)}, "critic": jnp.ones(2)}, {"mu": jnp.ones(5)})
-    error = {"losses/qf_loss": jnp.bool_(False), "params/actor": jnp.bool_(False), "params/critic": jnp.bool_(False)}
-    fresh = _State(end, jnp.int32(7), jnp.int32(-1), error)
-    every = jnp.ones((3, 2), bool)
+    args = mod.Args(**GUARD, **EXTRA.get(name, {}))
+    env = ToyBandit()
+    clean = mod.make_train(args, env)
+    state = fast_jit(clean.init)(jax.random.PRNGKey(0))
+    assert clean.warmup_steps == 2
+    state, _ = fast_jit(clean.chunk)(state)
+    kept, (_, nonfinite) = fast_jit(clean.chunk)(state)
+    assert not any(bool(v) for v in nonfinite.values())
+    differs(kept.learner.params, state.learner.params, "the learner after a learning chunk")
 
-    kept, is_kept = mod.params_guard(args, start, fresh, every)
-    _same(kept.learner, end)
-    assert bool(is_kept) and int(kept.error_step) == -1 and not any(bool(v) for v in kept.error.values())
+    real = mod.update
 
-    for keep in (every.at[0, 0].set(False), jnp.zeros((3, 2), bool)):  # one update not kept, or none
-        undone, is_kept = mod.params_guard(args, start, fresh, keep)
-        _same(undone.learner, start)
-        assert not bool(is_kept) and int(undone.error_step) == -1 and not any(bool(v) for v in undone.error.values())
+    def poisoning(args, tx, learner, batch, key, do_policy):  # the update, then a NaN in the actor; losses finite
+        learner, metrics, policy_metrics = real(args, tx, learner, batch, key, do_policy)
+        actor = jax.tree.map(lambda x: x.at[(0,) * x.ndim].set(jnp.nan), learner.params["actor"])
+        return learner._replace(params={**learner.params, "actor": actor}), metrics, policy_metrics
 
-    broken = end._replace(params={**end.params, "actor": {"w": jnp.array([1.0, jnp.nan, 1.0])}})
-    undone, is_kept = mod.params_guard(args, start, fresh._replace(learner=broken), every)
-    _same(undone.learner, start)
-    assert not bool(is_kept) and int(undone.error_step) == 7 * 4  # the chunk's last global step
-    assert {k: bool(v) for k, v in undone.error.items()} == {"losses/qf_loss": False, "params/actor": True,
-                                                             "params/critic": False}
-    not_kept, _ = mod.params_guard(args, start, fresh._replace(learner=broken), ~every)  # its NaN: no record
-    _same(not_kept.learner, start)
-    assert int(not_kept.error_step) == -1 and not any(bool(v) for v in not_kept.error.values())
-
-    earlier = fresh._replace(learner=broken, error_step=jnp.int32(20),
-                             error={**error, "losses/qf_loss": jnp.bool_(True)})
-    undone, _ = mod.params_guard(args, start, earlier, every)
-    _same(undone.learner, start)
-    assert int(undone.error_step) == 20  # the first record stays; the parameter is added to it
-    assert {k: bool(v) for k, v in undone.error.items()} == {"losses/qf_loss": True, "params/actor": True,
-                                                             "params/critic": False}
+    monkeypatch.setattr(mod, "update", poisoning)
+    fns = mod.make_train(args, env)
+    chunk = fast_jit(fns.chunk)
+    state = fast_jit(fns.init)(jax.random.PRNGKey(0))
+    state, (metrics, nonfinite) = chunk(state)  # the warm-up: its poisoned update is undone by the warm-up's select
+    assert not any(bool(v) for v in nonfinite.values()) and np.isnan(metrics["losses/qf_loss"])  # none counted
+    undone, (metrics, nonfinite) = chunk(state)
+    assert {k for k, v in nonfinite.items() if v} == {"params/actor"}
+    assert all(np.isfinite(v) for k, v in metrics.items() if k.startswith("losses/"))
+    leaves_equal(undone.learner, state.learner)
+    assert int(undone.step) == int(state.step) + 1  # the envs went on
 
 
 def _same(a, b):

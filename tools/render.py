@@ -1,31 +1,32 @@
 r"""Render one evaluation episode of a trained policy on g1-window-v0 as a GIF (or MP4).
 
-    python tools/render.py runs/<run>/checkpoint.npz --out rollout.gif [--steps 300] \
+    python tools/render.py runs/<run>/checkpoint.safetensors --out rollout.gif [--steps 300] \
         [--width 480 --height 360] [--camera side|free|NAME] [--fps 25] [--seed 0]
-    python tools/render.py --export-policy policy.npz runs/<run>/checkpoint.npz  # the actor alone, to share
-    python tools/render.py policy.npz --out rollout.gif                          # renders as the checkpoint
+    python tools/render.py --export-policy policy.safetensors runs/<run>/checkpoint.safetensors  # the actor alone
+    python tools/render.py policy.safetensors --out rollout.gif                  # renders as the checkpoint
 
 `--random-policy flowrl|snqf|sac|ppo` (instead of a checkpoint) renders freshly initialised parameters of that
 script (seeded by --seed), for demos and for checking the renderer without a trained run.
 
-The checkpoint is one seed's `checkpoint.npz` (its siblings of other seeds are not read) written by flowrl.py,
-snqf.py, sac.py or ppo.py: numpy arrays named by their key path in the script's RunnerState and a JSON header (see
-the scripts' save_checkpoint), never a pickle. Its "script" names the module to import (one of the four); its
-"args" rebuild that script's Args; the parameters and the observation normaliser are the first two fields
-(`learner`, `obs_norm`) of the script's RunnerState, whose structure comes from `jax.eval_shape` of the script's
-own `make_train(args, env).init` (nothing is compiled for that). The action is the deterministic one of each
+The checkpoint is one seed's `checkpoint.safetensors` (its siblings of other seeds are not read) written by
+flowrl.py, snqf.py, sac.py or ppo.py: a safetensors file of tensors named by their key path in the script's
+RunnerState, with a JSON header in its metadata (see the scripts' save_checkpoints), never a pickle. Its "script"
+names the module to import (one of the four); its "args" rebuild that script's Args; the parameters and the
+observation normaliser are the first two fields (`learner`, `obs_norm`) of the script's RunnerState, whose
+structure comes from `jax.eval_shape` of the script's own `make_train(args, env).init` (nothing is compiled for
+that). The action is the deterministic one of each
 script's `evaluate`, always (whatever --eval-deterministic the run used): flowrl/snqf integrate the flow from
 a^0 = 0, sac takes tanh of the Gaussian mean, ppo the Gaussian mean.
 
-Policy files: a checkpoint.npz is 0.4-1.6 GB at the defaults (critics, optimiser states, replay buffer, env
-state; docs/BENCHMARKS.md 6); `--export-policy POLICY.npz CHECKPOINT` writes (atomically) what rendering needs,
-about 4.4 MB at width 256 (flowrl, snqf and ppo defaults), 17 MB at 512 (sac's), and exits without rendering (it
-needs no OpenGL: MUJOCO_GL=disable unless MUJOCO_GL is set). It is an .npz of the checkpoint's
-`.learner.params['actor']...` and `.obs_norm...` arrays, under the checkpoint's names, with a JSON header
-{"format": "g1-policy-2", "script", "args", "global_step", "run_name", "arrays": [[name, shape, dtype], ...]}.
-load_policy and the command line take a policy file wherever they take a checkpoint. Either is read without
-pickle (a pickle, e.g. a checkpoint.pkl or policy.pkl of an older version, is refused unread: unpickling runs any
-code a file carries), and its arrays are checked against the script's RunnerState template (names, shapes, dtypes,
+Policy files: a checkpoint is 0.4-1.6 GB at the defaults (critics, optimiser states, replay buffer, env state;
+docs/BENCHMARKS.md 6); `--export-policy POLICY CHECKPOINT` writes (atomically) what rendering needs, about 4.4 MB
+at width 256 (flowrl, snqf and ppo defaults), 17 MB at 512 (sac's), and exits without rendering (it needs no
+OpenGL: MUJOCO_GL=disable unless MUJOCO_GL is set). It is a safetensors file of the checkpoint's
+`.learner.params['actor']...` and `.obs_norm...` tensors, under the checkpoint's names, with the JSON header
+{"format": "g1-policy-3", "script", "args", "global_step", "run_name"} in its metadata. load_policy and the
+command line take a policy file wherever they take a checkpoint. Either is read with safetensors, never unpickled
+(a pickle or an .npz, e.g. a checkpoint or policy file of an older version, is refused unread: unpickling runs any
+code a file carries), and its tensors are checked against the script's RunnerState template (names, shapes, dtypes,
 finite values) before anything is compiled; a policy file's actions are exactly those of its checkpoint.
 
 Rollout: the MJX env (`g1_window_env.G1WindowEnv`, impl "jax", one env) starts from `env.reset` (jitted; with
@@ -55,7 +56,6 @@ import os
 import shutil
 import subprocess
 import sys
-import zipfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -63,11 +63,10 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 SCRIPTS = ("flowrl.py", "snqf.py", "sac.py", "ppo.py")
-CHECKPOINT_FORMAT = "g1-checkpoint-2"  # the scripts' CHECKPOINT_FORMAT (tests/test_render.py checks they agree)
-POLICY_FORMAT = "g1-policy-2"  # the "format" of a policy file written by --export-policy (g1-policy-1: a pickle)
-HEADER = "__header__"  # the .npz member holding the JSON header, in checkpoints and policy files alike
-ACTOR, NORM = ".learner.params['actor']", ".obs_norm"  # name prefixes of the arrays a policy needs
-WHAT = "a checkpoint.npz of flowrl.py, snqf.py, sac.py or ppo.py nor a policy file of tools/render.py --export-policy"
+CHECKPOINT_FORMAT = "g1-checkpoint-3"  # the scripts' CHECKPOINT_FORMAT (tests/test_render.py checks they agree)
+POLICY_FORMAT = "g1-policy-3"  # a policy file of --export-policy (g1-policy-2: an .npz; g1-policy-1: a pickle)
+ACTOR, NORM = ".learner.params['actor']", ".obs_norm"  # name prefixes of the tensors a policy needs
+WHAT = "a checkpoint of flowrl.py, snqf.py, sac.py or ppo.py nor a policy file of tools/render.py --export-policy"
 HEADLESS_BACKENDS = ("egl", "osmesa")
 
 
@@ -135,6 +134,7 @@ except Exception as e:  # e.g. MUJOCO_GL=osmesa without libOSMesa fails inside P
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+import safetensors.numpy  # noqa: E402
 
 import simba  # noqa: E402
 from g1_window_env import ACTION_SIZE, FRAME_SKIP, OBS_SIZE, EnvConfig, G1WindowEnv  # noqa: E402
@@ -324,29 +324,20 @@ def _script_args(mod, saved: dict):
 
 
 def _read_header(path) -> dict:
-    """The JSON header of a checkpoint.npz or a policy file (an .npz, see export_policy), read without pickle; the
-    rest is checked by policy_parts (a checkpoint's header by its script's read_checkpoint)."""
+    """The JSON header of a checkpoint or a policy file (safetensors files, see export_policy), read without pickle;
+    the rest is checked by policy_parts (a checkpoint's header by its script's read_checkpoint)."""
     with open(path, "rb") as f:  # FileNotFoundError and other OSErrors: main() reports them
-        magic = f.read(4)
-    if magic[:1] == b"\x80":
-        raise ValueError(f"{path} is a pickle (a checkpoint.pkl or policy.pkl of an older version?): unpickling can "
-                         "run any code the file carries, so render.py does not read it; use a checkpoint.npz or a "
-                         "policy file exported from one")
-    if magic != b"PK\x03\x04":
-        raise ValueError(f"{path} is not {WHAT} (not an .npz file)")
+        magic = f.read(2)
+    if magic[:1] == b"\x80" or magic == b"PK":
+        raise ValueError(f"{path} is a pickle or an .npz (a checkpoint or policy file of an older version?): "
+                         "unpickling can run any code the file carries, so render.py does not read it; use a "
+                         "checkpoint.safetensors or a policy file exported from one")
     try:
-        with zipfile.ZipFile(path) as zf, zf.open(f"{HEADER}.npy") as f:
-            version = np.lib.format.read_magic(f)
-            if version not in ((1, 0), (2, 0)):
-                raise ValueError(f"npy format version {version}")
-            read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
-            shape, _, dtype = read(f)
-            if dtype.kind != "U" or shape != ():
-                raise ValueError(f"{HEADER} is {dtype} {shape}, not a string")
-            header = json.loads(str(np.frombuffer(f.read(dtype.itemsize), dtype)[0]))
+        with safetensors.safe_open(str(path), "np") as f:
+            header = json.loads((f.metadata() or {})["header"])
     except KeyError:
-        raise ValueError(f"{path} is not {WHAT} (an .npz without {HEADER})") from None
-    except Exception as e:  # noqa: BLE001 - zipfile, npy and JSON errors alike mean: not a readable header
+        raise ValueError(f"{path} is not {WHAT} (a safetensors file without a header)") from None
+    except Exception as e:  # noqa: BLE001 - safetensors' and JSON's errors alike mean: not a readable header
         raise ValueError(f"{path} is not {WHAT}, or is truncated or damaged ({type(e).__name__}: {e})") from None
     if not isinstance(header, dict) or header.get("format") not in (CHECKPOINT_FORMAT, POLICY_FORMAT):
         raise ValueError(f"{path} is not {WHAT} (format {header.get('format') if isinstance(header, dict) else None!r}; "
@@ -368,15 +359,16 @@ def train_state_template(mod, args, env):
 
 def _policy_arrays(path, env, header: dict):
     """(mod, args, names, arrays, treedef) of a checkpoint or a policy file whose header was read (_read_header):
-    the actor's and the normaliser's arrays by name, as in the checkpoint (".learner.params['actor']...",
-    ".obs_norm.mean", ...), checked against the script's RunnerState template: names, shapes, dtypes, finite values.
-    `treedef` rebuilds (actor params, RSNormState) from the arrays in the order of `names`."""
+    the actor's and the normaliser's tensors by name, as in the checkpoint (".learner.params['actor']...",
+    ".obs_norm.mean", ...), checked against the script's RunnerState template: names and shapes before any tensor is
+    read, then dtypes and finite values. `treedef` rebuilds (actor params, RSNormState) from the arrays in the order
+    of `names`."""
     mod = _script_module(header.get("script"))
     if header["format"] == POLICY_FORMAT:
-        if not isinstance(header.get("args"), dict) or not isinstance(header.get("arrays"), list):
-            raise ValueError(f"{path} is a {POLICY_FORMAT} policy file without its 'args' and 'arrays'")
+        if not isinstance(header.get("args"), dict):
+            raise ValueError(f"{path} is a {POLICY_FORMAT} policy file without its 'args'")
     else:
-        header = mod.read_checkpoint(path)  # the script's own checks of its header
+        header = mod.read_checkpoint(str(path))  # the script's own checks of its header
     args = _script_args(mod, header["args"])
     env = make_env() if env is None else env
     template = train_state_template(mod, args, env)
@@ -386,24 +378,29 @@ def _policy_arrays(path, env, header: dict):
     keystr = jax.tree_util.keystr
     want = [(ACTOR + keystr(k), s) for k, s in jax.tree_util.tree_flatten_with_path(head[0])[0]]
     want += [(NORM + keystr(k), s) for k, s in jax.tree_util.tree_flatten_with_path(head[1])[0]]
-    listed = {a[0] for a in header["arrays"] if isinstance(a, list) and a and isinstance(a[0], str)}
-    missing = [name for name, _ in want if name not in listed]
-    unexpected = sorted(listed - {name for name, _ in want}) if header["format"] == POLICY_FORMAT else []
-    if missing or unexpected:
-        raise ValueError(f"{path} does not hold the arrays {mod.__name__}.py with its args has (missing: "
-                         f"{', '.join(missing[:3]) or 'none'}; unexpected: {', '.join(unexpected[:3]) or 'none'})")
-    arrays = []
-    with zipfile.ZipFile(path) as zf:
+    with safetensors.safe_open(str(path), "np") as f:
+        listed = set(f.keys())
+        missing = [name for name, _ in want if name not in listed]
+        unexpected = sorted(listed - {name for name, _ in want}) if header["format"] == POLICY_FORMAT else []
+        if missing or unexpected:
+            raise ValueError(f"{path} does not hold the tensors {mod.__name__}.py with its args has (missing: "
+                             f"{', '.join(missing[:3]) or 'none'}; unexpected: {', '.join(unexpected[:3]) or 'none'})")
         for name, s in want:
-            x = mod._read_array(str(path), zf, name, (tuple(s.shape), np.dtype(s.dtype)))
-            if not mod._finite(name, x):
-                raise ValueError(f"{path}: {name} holds a non-finite value (NaN or inf)")
-            arrays.append(x)
+            shape = tuple(f.get_slice(name).get_shape())
+            if shape != tuple(s.shape):
+                raise ValueError(f"{path}: {name} has shape {shape}, but {mod.__name__}.py with its args expects "
+                                 f"{tuple(s.shape)}")
+        arrays = [f.get_tensor(name) for name, _ in want]
+    for (name, s), x in zip(want, arrays):
+        if x.dtype != s.dtype:
+            raise ValueError(f"{path}: {name} is {x.dtype}, but {mod.__name__}.py with its args expects {s.dtype}")
+        if not mod._finite(name, x):
+            raise ValueError(f"{path}: {name} holds a non-finite value (NaN or inf)")
     return mod, args, [name for name, _ in want], arrays, jax.tree.structure(head)
 
 
 def policy_parts(path, env: G1WindowEnv | None = None, header: dict | None = None):
-    """(mod, args, actor_params, obs_norm) of a checkpoint.npz or a policy file: the script's module, its Args,
+    """(mod, args, actor_params, obs_norm) of a checkpoint or a policy file: the script's module, its Args,
     learner.params["actor"] and the observation normaliser (a simba.RSNormState), as jax arrays, after checking
     the file's arrays against the script's RunnerState template (names, shapes, dtypes, finite values). `env`
     (built if None) only gives the template's shapes; `header`: the file's header when already read."""
@@ -414,7 +411,7 @@ def policy_parts(path, env: G1WindowEnv | None = None, header: dict | None = Non
 
 
 def load_policy(path, env: G1WindowEnv | None = None):
-    """(args, policy_fn) of a checkpoint.npz or a policy file (export_policy): the script's Args and its
+    """(args, policy_fn) of a checkpoint or a policy file (export_policy): the script's Args and its
     deterministic evaluation policy (see make_policy). `env` (built if None) only gives the RunnerState template's
     shapes."""
     mod, args, actor, obs_norm = policy_parts(path, env)
@@ -422,26 +419,25 @@ def load_policy(path, env: G1WindowEnv | None = None):
 
 
 def export_policy(checkpoint_path, out_path, env: G1WindowEnv | None = None) -> dict:
-    """Write the policy file of a checkpoint.npz to out_path (atomically: a .tmp file, fsynced, then os.replace)
-    and return its header: {"format": "g1-policy-2", "script", "args", "global_step", "run_name", "arrays": [[name,
-    shape, dtype], ...]}. The file is an .npz of the checkpoint's actor and normaliser arrays, under their
-    checkpoint names, and that header as JSON (no pickle). Renders nothing."""
+    """Write the policy file of a checkpoint to out_path (atomically: a .tmp file, fsynced, then os.replace) and
+    return its header: {"format": "g1-policy-3", "script", "args", "global_step", "run_name"}. The file is a
+    safetensors file of the checkpoint's actor and normaliser tensors, under their checkpoint names, with that
+    header as JSON in its metadata (no pickle). Renders nothing."""
     header = _read_header(checkpoint_path)
     if header["format"] == POLICY_FORMAT:
         raise ValueError(f"{checkpoint_path} is a policy file already ({POLICY_FORMAT}); --export-policy takes a "
-                         "checkpoint.npz")
+                         "checkpoint.safetensors")
     if os.path.exists(out_path) and os.path.samefile(checkpoint_path, out_path):
         raise ValueError(f"{out_path} is the checkpoint itself; write the policy file elsewhere")
     mod, _, names, arrays, _ = _policy_arrays(checkpoint_path, env, header)
     header = mod.read_checkpoint(str(checkpoint_path))
-    policy = {
-        "format": POLICY_FORMAT, "script": header["script"], "args": header["args"],
-        "global_step": header["global_step"], "run_name": header["run_names"][header["seed_index"]],
-        "arrays": [[name, list(x.shape), x.dtype.str] for name, x in zip(names, arrays)],
-    }
+    policy = {"format": POLICY_FORMAT, "script": header["script"], "args": header["args"],
+              "global_step": header["global_step"], "run_name": header["run_names"][header["seed_index"]]}
     tmp = f"{out_path}.tmp"
     try:
-        mod._write_npz(tmp, {HEADER: np.array(json.dumps(policy)), **dict(zip(names, arrays))})
+        safetensors.numpy.save_file(dict(zip(names, arrays)), tmp, metadata={"header": json.dumps(policy)})
+        with open(tmp, "rb") as f:
+            os.fsync(f.fileno())
         os.replace(tmp, out_path)
     finally:
         if os.path.exists(tmp):
@@ -489,11 +485,11 @@ def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 epilog="examples:\n" + __doc__.split("\n\n")[1],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("checkpoint", nargs="?", help="runs/<run>/checkpoint.npz of flowrl.py, snqf.py, sac.py or ppo.py, "
-                   "or a policy file written by --export-policy")
-    p.add_argument("--export-policy", metavar="POLICY.npz", help="write the checkpoint's actor and observation "
-                   "normaliser to POLICY.npz (about 4 MB at width 256, 17 MB at 512; render it as a checkpoint) and "
-                   "exit without rendering; the other options are ignored")
+    p.add_argument("checkpoint", nargs="?", help="runs/<run>/checkpoint.safetensors of flowrl.py, snqf.py, sac.py or "
+                   "ppo.py, or a policy file written by --export-policy")
+    p.add_argument("--export-policy", metavar="POLICY", help="write the checkpoint's actor and observation "
+                   "normaliser to the file POLICY (about 4 MB at width 256, 17 MB at 512; render it as a checkpoint) "
+                   "and exit without rendering; the other options are ignored")
     p.add_argument("--random-policy", metavar="SCRIPT", help="render fresh parameters of SCRIPT (flowrl, snqf, sac, "
                    "ppo) instead of a checkpoint")
     p.add_argument("--out", default="rollout.gif", help="output file: .gif (Pillow) or .mp4 (needs imageio)")
