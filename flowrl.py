@@ -468,9 +468,10 @@ def make_train(args: Args, env, eval_env=None) -> TrainFns:
 
 # ====================== infrastructure: a learner may skip everything below this line ======================
 #
-# What only `run` and `__main__` call: argument checks, checkpoints, logging, devices, the Python loop; the same code in
-# the four scripts bar each one's own checks (tests/test_layout.py; the long notes: docs/ALGORITHMS.md). `chunk` is one
-# jitted lax.scan; --num-devices splits the seeds over local devices with jax.shard_map. Non-finite guards: above.
+# What only `run` and `__main__` call: argument checks, checkpoints, logging, devices, the Python loop; the same code
+# in the four scripts bar each one's own checks (tests/test_layout.py; the long notes: docs/ALGORITHMS.md 7). `chunk`
+# is one jitted lax.scan; --num-devices splits the seeds over local devices with jax.shard_map. Non-finite guards:
+# in `chunk`, above.
 
 RESUMABLE_CHANGES = ("num_devices", "total_timesteps", "eval_every", "checkpoint_every", "time_limit", "save_buffer",
                      "resume", "tensorboard", "track", "wandb_project_name")  # all other fields must stay on resume
@@ -699,9 +700,12 @@ def _nanmean(x) -> float:
     return float(np.mean(x[np.isfinite(x)])) if np.isfinite(x).any() else float("nan")
 
 
-def run(args: Args, env, eval_env=None, fns: TrainFns | None = None, started: float | None = None) -> int:
+def run(args: Args, env, eval_env=None, fns: TrainFns | None = None, started: float | None = None,
+        startup: dict | None = None) -> int:
     """Train args.num_seeds seeds; returns the exit code (1 after a non-finite chunk). `fns`: a make_train result of
-    the same env and args (bar the loop's fields) to reuse (tests); `started`: when --time-limit's clock started."""
+    the same env and args (bar the loop's fields) to reuse (tests); `started`: when --time-limit's clock started (the
+    process's start); `startup`: the seconds of the start-up's earlier parts, printed with the first row."""
+    started, startup, t0 = time.time() if started is None else started, dict(startup or {}), time.time()
     validate_args(args)
     fns = make_train(args, env, eval_env) if fns is None else fns
     seeds, (init, chunk, evaluate) = np.arange(args.seed, args.seed + args.num_seeds), batched(fns, num_devices(args))
@@ -714,8 +718,17 @@ def run(args: Args, env, eval_env=None, fns: TrainFns | None = None, started: fl
             state = state._replace(warmup_until=state.step + fns.warmup_steps)
     else:
         state, run_names, start = init(keys), [f"{args.exp_name}__{s}__{int(time.time())}" for s in seeds], 0
+    jax.block_until_ready(state)
+    startup["init"] = time.time() - t0  # init, its compile included, or the checkpoint's load
+    compiles = []  # (event, seconds) of JAX's compiles from here to the first row, which the start-up line sums up
+    listeners = (lambda event, secs, *_, **__: compiles.append((event, secs)),
+                 lambda event, *_, **__: compiles.append((event, 0.0)))
+    jax.monitoring.register_event_duration_secs_listener(listeners[0])
+    jax.monitoring.register_event_listener(listeners[1])
     root = os.path.dirname(os.path.dirname(os.path.abspath(args.resume))) if args.resume else "runs"
     run_dirs = [os.path.join(root, name) for name in run_names]
+    for d in run_dirs:
+        os.makedirs(d, exist_ok=True)
     params = jax.tree.map(lambda x: x[0], state.learner.params)
     print("parameters: " + ", ".join(f"{name} {simba.num_params(p):,}" for name, p in params.items())
           + f" (total {simba.num_params(params):,})")
@@ -734,9 +747,9 @@ def run(args: Args, env, eval_env=None, fns: TrainFns | None = None, started: fl
     next_eval, next_ckpt = ((start // n + 1) * n for n in (args.eval_every, args.checkpoint_every))
     evals = {k: np.full(args.num_seeds, np.nan) for k in EVAL_KEYS}
     step, timed_steps, timed_seconds, code, last_good = start, 0, 0.0, 0, args.resume
-    deadline = (time.time() if started is None else started) + (args.time_limit or math.inf)
-    finished = start >= args.total_timesteps  # nothing to do
-    print("compiling the training chunk, then running the first one (a GPU: 1-4 minutes; a CPU: 3-10 minutes)")
+    deadline, finished = started + (args.time_limit or math.inf), start >= args.total_timesteps  # (nothing to do)
+    print("compiling the training chunk (a GPU: 1-3 minutes, seconds from a warm cache; a CPU: 3-10 minutes)")
+    t_first = time.time()
     while not finished:
         t0, before = time.time(), step
         state, out = chunk(state)
@@ -770,6 +783,14 @@ def run(args: Args, env, eval_env=None, fns: TrainFns | None = None, started: fl
         print(f"step {step:>10,} | {sps:8,.0f} SPS | ETA {(args.total_timesteps - step) / sps / 60:6.1f} min | train "
               f"return {_nanmean(metrics['charts/episodic_return']):7.2f} | eval return "
               f"{_nanmean(evals[EVAL_KEYS[0]]):7.2f} | success {_nanmean(evals[EVAL_KEYS[2]]):4.0%}", flush=True)
+        if "compile" not in startup:  # from `started` to the first row; compile: tracing, lowering and XLA's
+            startup["compile"] = sum(s for e, s in compiles if e.startswith("/jax/core/compile/"))
+            startup["first chunk"] = time.time() - t_first - startup["compile"]
+            hits = sum(e == "/jax/compilation_cache/cache_hits" for e, _ in compiles)
+            print(f"start-up: first row after {time.time() - started:.0f} s (" + ", ".join(
+                f"{k} {v:.0f} s" for k, v in startup.items()) + f"; {hits} programs from the compile cache)")
+            jax.monitoring.unregister_event_duration_listener(listeners[0])
+            jax.monitoring.unregister_event_listener(listeners[1])
         for i in np.flatnonzero(np.any(list(nonfinite.values()), 0)):
             print(f"error: non-finite {', '.join(k for k in sorted(nonfinite) if nonfinite[k][i])} in the chunk ending "
                   f"at global step {step:,} (seed {seeds[i]}); the chunk was undone, training stops here without "
@@ -788,8 +809,18 @@ def run(args: Args, env, eval_env=None, fns: TrainFns | None = None, started: fl
     return code
 
 
+def process_start() -> float:
+    """The Unix time this process started (Linux's /proc; elsewhere: now)."""
+    try:
+        with open("/proc/self/stat") as stat, open("/proc/uptime") as uptime:
+            ticks = int(stat.read().rsplit(")", 1)[1].split()[19])  # field 22, starttime, in clock ticks
+            return time.time() - float(uptime.read().split()[0]) + ticks / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return time.time()
+
+
 if __name__ == "__main__":
-    started = time.time()  # JAX's persistent compilation cache, shared by the four scripts ("": none):
+    started, t_main = process_start(), time.time()  # JAX's persistent compilation cache, shared by the scripts:
     jax.config.update("jax_compilation_cache_dir",
                       os.path.expanduser(os.environ.get("JAX_COMPILATION_CACHE_DIR", "~/.cache/flowrl-g1/jax")))
     args = tyro.cli(Args)
@@ -799,10 +830,11 @@ if __name__ == "__main__":
             check_checkpoints(args.resume, args)
     except ValueError as e:
         sys.exit(f"{os.path.basename(__file__)}: {e}")
-    seeds_per_device = args.num_seeds // num_devices(args)  # MJX steps a device's seeds as one batch of envs
+    seeds_per_device, t_env = args.num_seeds // num_devices(args), time.time()  # a device's seeds: one env batch
     env = G1WindowEnv(EnvConfig(impl=args.impl), num_envs=args.num_envs * seeds_per_device)
     eval_env = G1WindowEnv(EnvConfig(impl=args.impl), num_envs=args.num_eval_envs * seeds_per_device)
+    startup = {"imports": t_main - started, "args": t_env - t_main, "env": time.time() - t_env}
     try:
-        sys.exit(run(args, env, eval_env, started=started))
+        sys.exit(run(args, env, eval_env, started=started, startup=startup))
     except CheckpointError as e:
         sys.exit(f"{os.path.basename(__file__)}: {e}")

@@ -11,50 +11,30 @@ Learning", arXiv 2506.12811, "the paper"): self-normalised Q-weighted flow match
           actor_loss, Polyak Adam step on v_theta, CFM weighted by softmax(Qbar / alpha); Q' <- (1 - rate) Q' + rate Q
     evaluate every eval_every env steps (a^0 = 0)
 
-Policy: a velocity field v_theta(t, s, a^t) (SimBa, 2 blocks, input concat(s, a^t, t)). Sampling
-draws a^0 ~ N(0, I) clipped to [-1, 1], integrates da/dt = v_theta from t = 0 to 1 with
-`flow_steps` midpoint steps (2 calls of v_theta each) and squashes with tanh. Conditional flow
-matching (CFM) on a buffer action a, with t ~ U(0, 1) and a fresh a^0 per sample:
+Policy: a velocity field v_theta(t, s, a^t) (SimBa, 2 blocks, input concat(s, a^t, t)). Sampling draws a^0 ~ N(0, I)
+clipped to [-1, 1], integrates da/dt = v_theta from t = 0 to 1 with `flow_steps` midpoint steps and squashes with
+tanh. Conditional flow matching (CFM) on a buffer action a, with t ~ U(0, 1) and a fresh a^0 per sample:
     a^t = t a + (1 - t) a^0,   target velocity a - a^0,   cfm(s, a) = ||v_theta(t, s, a^t) - (a - a^0)||^2
 Critic (twin Q, target Q'):   y = r + gamma (1 - terminated) min_i Q'_i(s', a'), a' ~ pi(s');  sum_i MSE(Q_i, y).
 
-SNQF weights each buffer action's CFM term by exp(Qbar(s, a) / alpha) with the current critic (docs/ALGORITHMS.md 2):
-    policy:   mean(-q_pi) + lambda mean(w * cfm(s, a)),  q_pi = min_i Q_i(s, a'), a' ~ pi_theta(s)
-              w = B softmax_batch(Qbar(s, a) / alpha),   Qbar = min_i Q_i(s, a) over the ONLINE twins
-"Self-normalising": the partition function Z(s) of the Q-tilted behaviour policy pi_beta exp(Q / alpha) / Z
-cancels in the gradient; over a batch this is the softmax, i.e. weights normalised to mean 1. a' is
-reparameterised through the flow; w is gradient-stopped and has no gradient path into the critic.
-Three networks: actor, critic (+ its target).
+SNQF weights each buffer action's CFM term by exp(Qbar(s, a) / alpha) with the current critic:
+    policy:                   mean(-q_pi) + lambda mean(w * cfm(s, a)),  q_pi = min_i Q_i(s, a'), a' ~ pi_theta(s)
+                              w = B softmax_batch(Qbar(s, a) / alpha'),  Qbar = min_i Q_i(s, a), the ONLINE twins
+                              alpha' = alpha std_batch(Qbar) (--alpha-relative), or alpha (--no-alpha-relative)
+"Self-normalising": the partition function of the Q-tilted behaviour policy pi_beta exp(Q / alpha) / Z cancels in
+the gradient; over a batch this is the softmax, weights of mean 1. a' is reparameterised through the flow; w is
+gradient-stopped. Three networks: policy, Q, Q'.
 
 "The reference JAX code" is the JAX FlowRL behind the source study's results (KshitijBhat/humanoid-bench,
-jaxrl_m/examples/mujoco/flowrl.py); "the official code" is the paper's PyTorch FlowRL (bytedance/FlowRL);
-"the reference codes" are both. docs/ALGORITHMS.md has their equations and hyperparameters, with sources.
-SNQF's own choices:
-  * Qbar uses the online twins: they are the critic the policy maximises (q_pi), so both terms agree on
-    what is good; the target is a lagged copy kept for bootstrapping.
-  * alpha is scale-aware by default (--alpha-relative): alpha * std_batch(Qbar), so the tilt does not drift
-    as Q grows; for Gaussian Qbar the effective sample size is exp(-1 / alpha^2) of the batch, 37% at the
-    default alpha 1. --no-alpha-relative uses alpha in Q units, as the study's exp(Qbar / alpha).
-How this differs from flowrl.py: no Q_beta*, V_beta*, expectile or clipped gap weight (FlowRL: w =
-clip(lambda exp(relu(g) - mean relu(g)), 1e-3, 1), lambda inside the clip); here lambda multiplies the
-weighted CFM term. With weights of mean 1, lambda 0.1 gives that term FlowRL's scale (its w is ~lambda).
-
-Shared choices (identical in flowrl.py and snqf.py), against the paper and the reference codes:
-  * cfm(s, a) sums the squared error over action dims, as the paper's norm; the reference codes average
-    them (--cfm-reduction mean), 1/37 of the sum on the G1.
-  * Flow target space: the buffer stores the squashed action in [-1, 1]; the flow's endpoint is the
-    pre-tanh action a = arctanh(clip(action, -1 + eps, 1 - eps)), consistent with the tanh applied
-    after sampling. The official code regresses the squashed action itself (--cfm-target squashed).
-  * Evaluation is deterministic, a^0 = 0 (the mode of the noise); the official code evaluates with
-    sampled a^0 (--no-eval-deterministic).
-  * Polyak with the reference convention tau = 0.95 (`target_update_rate`): target <- 0.05 target
-    + 0.95 online, once per policy update, i.e. every `policy_frequency` critic updates.
-  * Bootstrapping stops only at termination; time-limit truncations bootstrap from final_obs.
-  * Observations are stored raw and normalised at use with RSNorm (SimBa), which is updated with
-    every collected batch; the reference codes feed them raw (--no-obs-norm).
-  * num_envs envs and updates_per_step updates per batched env step instead of one env and one update per
-    env step (the reference setup: --num-envs 1 --updates-per-step 1 --batch-size 256).
-How the script runs (scan layout, warm-up, devices, non-finite guards): the notes below the fence line.
+jaxrl_m/examples/mujoco/flowrl.py); "the official code" is the paper's PyTorch FlowRL (bytedance/FlowRL).
+SNQF's own choices (why, with the study's form: docs/ALGORITHMS.md section 2):
+  * Qbar uses the online twins, the critic the policy maximises (q_pi); the target Q' only bootstraps.
+  * alpha is scale-aware by default: for Gaussian Qbar the weights' effective sample size is exp(-1 / alpha^2) of
+    the batch (37% at alpha 1) whatever the Q scale; --no-alpha-relative is the study's exp(Qbar / alpha).
+  * lambda multiplies the weighted CFM term (FlowRL: inside the clip); weights of mean 1 give it FlowRL's scale.
+flowrl.py differs in the CFM weights alone: clip(lambda exp(relu(g) - mean relu(g)), 1e-3, 1) from Q_beta*, V_beta*.
+What both share against the paper (summed CFM error, pre-tanh flow target, deterministic evaluation, the Polyak
+convention, RSNorm, batched env steps): docs/ALGORITHMS.md; how the script runs: the notes below the fence line.
 """
 
 import csv
@@ -64,141 +44,73 @@ import importlib.util
 import json
 import math
 import os
-import socket
-import struct
 import sys
 import time
-import zipfile
-from dataclasses import dataclass
-from typing import Any, Callable, NamedTuple
+from typing import Any, Callable, Literal, NamedTuple, get_args, get_origin
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+import safetensors.numpy
+import tensorboardX
 import tyro
 
 import simba
-from g1_window_env import SUCCESS_RETURN, TERMINATION_CAUSES, split_shared, vmap_mapped
+from g1_window_env import (EVAL_KEYS, EnvConfig, G1WindowEnv, episode_metrics, episode_stats, evaluate_policy,
+                           vmap_mapped)
 
 
-@dataclass
+@dataclasses.dataclass
 class Args:
-    network: str = "simba"
-    """network family: "simba" (residual SimBa blocks, docs/ALGORITHMS.md 3) or "plain" (the reference codes' MLPs)"""
-    hidden: int = 256
-    """hidden width of every network (reference: 512; this default: docs/BENCHMARKS.md 4.10)"""
-    expansion: int = 4
-    """SimBa block's inner expansion factor (inner width = expansion * hidden)"""
-    critic_blocks: int = 3
-    """SimBa blocks of each critic network (SimBa, docs/ALGORITHMS.md 3: 3)"""
-    actor_blocks: int = 2
-    """SimBa blocks of the velocity field (actor; SimBa: 2)"""
-    flow_steps: int = 1
-    """midpoint steps integrating the flow from t = 0 to 1 (2 velocity-field calls each; reference: 1)"""
-    cfm_target: str = "pretanh"
-    """flow endpoint for a buffer action: "pretanh" (arctanh of the stored squashed action, consistent
-    with the tanh after sampling) or "squashed" (the stored action itself, as the reference codes)"""
-    action_eps: float = 1e-6
-    """buffer actions are clipped to +-(1 - action_eps) before arctanh"""
-    cfm_reduction: str = "sum"
-    """how cfm(s, a) reduces the squared velocity error over action dims: "sum" (the paper's squared norm) or
-    "mean" (both reference codes; 1/37 of the sum on the G1, so it weakens the CFM term against -Q 37-fold)"""
-    lam: float = 0.1
-    """lambda: SNQF multiplies the weighted CFM term by it (the weights have mean 1; FlowRL's reference: 0.1)"""
-    alpha: float = 1.0
-    """temperature of the weights softmax(Qbar / alpha); in units of the batch std of Qbar (see alpha_relative)"""
-    alpha_relative: bool = True
-    """scale alpha by std_batch(Qbar) (scale-aware); --no-alpha-relative: alpha in Q units"""
-    learning_rate: float = 3e-4
-    """Adam learning rate of every network (reference: 3e-4)"""
-    gamma: float = 0.99
-    """discount factor (reference: 0.99)"""
-    policy_frequency: int = 2
-    """critic updates per policy update; the target networks are updated together with the policy (reference: 2)"""
-    target_update_rate: float = 0.95
-    """Polyak factor, reference convention (their tau): target <- (1 - rate) target + rate online (reference: 0.95)"""
-    obs_norm: bool = True
-    """normalise observations with RSNorm (SimBa) before every network; --no-obs-norm feeds raw observations,
-    as the reference codes"""
-    obs_clip: float = 10.0
-    """RSNorm-normalised observations are clipped to +-obs_clip"""
-    num_envs: int = 1024
-    """parallel training envs per seed (reference: 1; the reference setup: --num-envs 1 --updates-per-step 1
-    --batch-size 256)"""
-    updates_per_step: int = 16
-    """gradient updates per batched env step; the update-to-data ratio is updates_per_step / num_envs
-    (reference: 1 / 1; this default: docs/BENCHMARKS.md 4.8-4.11)"""
-    batch_size: int = 1024
-    """minibatch size of every update (reference: 256)"""
-    compute_dtype: str = "float32"
-    """dtype the gradient updates compute the networks in: "float32", or "bfloat16" (bf16 copies of the float32
-    parameters: bf16 matmuls and activations, layer norms in float32; parameters, Adam's state and acting stay
-    float32)"""
-    buffer_size: int = 1_000_000
-    """replay capacity per seed (circular, on device; reference: 1M)"""
-    recent_fraction: float = 0.0
-    """fraction of every minibatch drawn from the newest --recent-window transitions, the rest uniformly from the
-    whole buffer (reference: 0.2 of the newest 2048; 0: uniform)"""
-    recent_window: int = 2048
-    """number of newest transitions that --recent-fraction draws from (reference: 2048)"""
-    learning_starts: int = 5000
-    """length of the warm-up in env steps: uniform-random actions, no updates (rounded up to whole batched steps;
-    reference: 5000)"""
+    network: Literal["simba", "plain"] = "simba"  # SimBa residual blocks (docs/ALGORITHMS.md 3) or the reference MLPs
+    hidden: int = 256  # hidden width of every network (reference: 512; this default: docs/BENCHMARKS.md 4.10)
+    expansion: int = 4  # SimBa block's inner expansion factor (inner width = expansion * hidden)
+    critic_blocks: int = 3  # SimBa blocks of each critic network (SimBa, docs/ALGORITHMS.md 3: 3)
+    actor_blocks: int = 2  # SimBa blocks of the velocity field (actor; SimBa: 2)
+    flow_steps: int = 1  # midpoint steps integrating the flow from t = 0 to 1 (2 v_theta calls each; reference: 1)
+    cfm_target: Literal["pretanh", "squashed"] = "pretanh"  # flow endpoint: arctanh(buffer action) or the action
+    action_eps: float = 1e-6  # buffer actions are clipped to +-(1 - action_eps) before arctanh
+    cfm_reduction: Literal["sum", "mean"] = "sum"  # over action dims: the paper's norm, the reference codes' mean
+    lam: float = 0.1  # lambda: SNQF multiplies the weighted CFM term by it (weights of mean 1; FlowRL's ref.: 0.1)
+    alpha: float = 1.0  # temperature of the weights softmax(Qbar / alpha); in std_batch(Qbar) units (--alpha-relative)
+    alpha_relative: bool = True  # scale alpha by std_batch(Qbar) (scale-aware); --no-alpha-relative: alpha in Q units
+    learning_rate: float = 3e-4  # Adam learning rate of every network (reference: 3e-4)
+    gamma: float = 0.99  # discount factor (reference: 0.99)
+    policy_frequency: int = 2  # critic updates per policy and target-network update (reference: 2)
+    target_update_rate: float = 0.95  # Polyak, reference convention: target <- (1 - rate) target + rate online
+    obs_norm: bool = True  # normalise observations with RSNorm (SimBa); --no-obs-norm: raw, as the reference codes
+    obs_clip: float = 10.0  # RSNorm-normalised observations are clipped to +-obs_clip
+    num_envs: int = 1024  # parallel training envs per seed (the reference setup: --num-envs 1 --updates-per-step 1)
+    updates_per_step: int = 16  # gradient updates per batched env step (this default: docs/BENCHMARKS.md 4.8-4.11)
+    batch_size: int = 1024  # minibatch size of every update (reference: 256)
+    compute_dtype: Literal["float32", "bfloat16"] = "float32"  # the updates' (bf16: copies of float32 parameters)
+    buffer_size: int = 1_000_000  # replay capacity per seed (circular, on device; reference: 1M)
+    recent_fraction: float = 0.0  # minibatch share from the newest --recent-window transitions (reference: 0.2)
+    recent_window: int = 2048  # number of newest transitions that --recent-fraction draws from (reference: 2048)
+    learning_starts: int = 5000  # env steps of warm-up: random actions, no updates (reference: 5000)
     # --- run and scale -------------------------------------------------------------------------------------
-    exp_name: str = os.path.splitext(os.path.basename(__file__))[0]
-    """experiment name; each seed logs to runs/<exp_name>__<seed>__<unix time>/"""
-    seed: int = 1
-    """seed of the first run; --num-seeds K trains seeds seed .. seed+K-1"""
-    num_seeds: int = 1
-    """seeds trained at once with jax.vmap (each logs and checkpoints to its own run dir)"""
-    num_devices: int = 1
-    """local devices to split the work over (0: all of them). Several seeds: --num-seeds must be a multiple of it,
-    each device trains its own seeds (envs, buffers, parameters; jax.shard_map). One seed: its training envs
-    are split over the devices, the rest replicated (--num-envs a multiple of it; impl jax only)"""
-    impl: str = "auto"
-    """MJX implementation for g1_window_env.EnvConfig: "auto" (warp on GPU when installed, else jax), "jax", "warp" """
-    total_timesteps: int = 2_000_000
-    """env steps per seed, the warm-up included (the last chunk may overshoot by less than one chunk)"""
-    steps_per_chunk: int = 50
-    """batched env steps per jitted chunk (one lax.scan); one CSV row and progress line per chunk"""
-    num_eval_envs: int = 16
-    """parallel evaluation episodes per seed (only each env's first episode counts)"""
-    eval_every: int = 100_000
-    """evaluate every this many env steps, and at the end"""
-    eval_max_steps: int = 0
-    """evaluation horizon in env steps; 0 means the env's episode length (1000 for g1-window-v0)"""
-    eval_deterministic: bool = True
-    """evaluate with a^0 = 0 (deterministic); otherwise with sampled a^0 like training (as the reference codes)"""
-    checkpoint_every: int = 500_000
-    """write runs/<run_name>/checkpoint.npz every this many env steps, and at the end"""
-    save_buffer: bool = True
-    """include the replay buffer in checkpoints (about 1 GB per seed at the defaults); without it a
-    resumed run refills the buffer with a warm-up of learning_starts random-action steps, which count as env steps"""
-    time_limit: float = 0.0
-    """stop once this many seconds have passed since the command started (env build, compilation included; 0: no limit),
-    after the chunk that crosses it and with a last evaluation and checkpoint, so that a job under a
-    wall-clock limit ends cleanly and --resume continues it; also a fixed wall-clock budget per run"""
-    resume: str | None = None
-    """path of a checkpoint.npz to continue from (same args; total_timesteps, eval_every,
-    checkpoint_every, time_limit and save_buffer may change); appends to the same metrics.csv, after dropping
-    its rows past the checkpoint's step"""
-    tensorboard: bool = True
-    """write TensorBoard event files next to metrics.csv (tensorboard --logdir runs); --no-tensorboard skips them"""
-    track: bool = False
-    """also log to Weights & Biases (pip install wandb; project --wandb-project-name), one W&B run per seed"""
-    wandb_project_name: str = "flowrl-g1"
-    """the Weights & Biases project of --track"""
-    compile_cache: str = dataclasses.field(
-        default_factory=lambda: os.environ.get("JAX_COMPILATION_CACHE_DIR", "~/.cache/flowrl-g1/jax"))
-    """directory of JAX's persistent compilation cache, shared by the four scripts: a later run with the same
-    shapes, versions and device loads its compiled programs from there instead of compiling them again (default:
-    $JAX_COMPILATION_CACHE_DIR where set, else ~/.cache/flowrl-g1/jax; "": no cache)"""
+    exp_name: str = os.path.splitext(os.path.basename(__file__))[0]  # runs/<exp_name>__<seed>__<unix time>/
+    seed: int = 1  # seed of the first run; --num-seeds K trains seeds seed .. seed+K-1
+    num_seeds: int = 1  # seeds trained at once with jax.vmap (each logs and checkpoints to its own run dir)
+    num_devices: int = 1  # local devices to split the seeds over (0: all; --num-seeds a multiple of it)
+    impl: Literal["auto", "jax", "warp"] = "auto"  # MJX implementation; auto: warp on GPU when installed, else jax
+    total_timesteps: int = 2_000_000  # env steps per seed, the warm-up included (the last chunk may overshoot)
+    steps_per_chunk: int = 50  # batched env steps per jitted chunk (one lax.scan); one CSV row per chunk
+    num_eval_envs: int = 16  # parallel evaluation episodes per seed (only each env's first episode counts)
+    eval_every: int = 100_000  # evaluate every this many env steps, and at the end
+    eval_max_steps: int = 0  # evaluation horizon in env steps; 0: the env's episode length (1000 on g1-window-v0)
+    eval_deterministic: bool = True  # evaluate with a^0 = 0; otherwise with sampled a^0 (as the reference codes)
+    checkpoint_every: int = 500_000  # write runs/<run>/checkpoint.safetensors every this many env steps, and last
+    save_buffer: bool = True  # checkpoint the replay buffer (~1 GB per seed); without, a resume refills it (warm-up)
+    time_limit: float = 0.0  # stop after the chunk crossing this many seconds, evaluated and checkpointed (0: none)
+    resume: str | None = None  # a checkpoint.safetensors to continue from (same args bar RESUMABLE_CHANGES)
+    tensorboard: bool = True  # write TensorBoard event files next to metrics.csv (tensorboard --logdir runs)
+    track: bool = False  # also log to Weights & Biases (pip install wandb), one W&B run per seed
+    wandb_project_name: str = "flowrl-g1"  # the Weights & Biases project of --track
 
 
-# ---------------------------------------------------------------------------------------------------
-# Networks. Twin critics are one stacked parameter tree (simba.init_ensemble) evaluated under vmap.
-# ---------------------------------------------------------------------------------------------------
+# --- Networks. Twin critics are one stacked parameter tree (simba.init_ensemble) evaluated under vmap. ------------
 
 NETWORKS = {"simba": ("simba", "simba"), "plain": ("plain_critic", "plain_actor")}  # (critic kind, actor kind)
 
@@ -266,9 +178,7 @@ def cfm_per_sample(actor_params: dict, obs, a, a0, t, reduction: str = "sum") ->
     return jnp.mean(squared_error, -1) if reduction == "mean" else jnp.sum(squared_error, -1)
 
 
-# ---------------------------------------------------------------------------------------------------
-# Losses: pure functions of the parameters, a minibatch, the random draws and `args` (static numbers).
-# ---------------------------------------------------------------------------------------------------
+# --- Losses: pure functions of the parameters, a minibatch, the random draws and `args` (static numbers). ------------
 
 class Batch(NamedTuple):
     obs: jax.Array         # (B, obs_size); normalised where the losses see it
@@ -311,9 +221,7 @@ def actor_loss(actor_params, critic_params, batch: Batch, a0_pi, a0_cfm, t, args
     return jnp.mean(-q_pi) + args.lam * jnp.mean(weights * cfm), {"cfm": cfm, "weights": weights}
 
 
-# ---------------------------------------------------------------------------------------------------
-# Replay buffer (on device, circular, per seed). Row `capacity` is a scratch row for rejected writes.
-# ---------------------------------------------------------------------------------------------------
+# --- Replay buffer (on device, circular, per seed). Row `capacity` is a scratch row for rejected writes. -------------
 
 class Buffer(NamedTuple):
     obs: jax.Array         # (capacity + 1, obs_size) raw observations
@@ -362,9 +270,7 @@ def buffer_sample(buffer: Buffer, key: jax.Array, batch_size: int, recent_fracti
     return Batch(buffer.obs[idx], buffer.action[idx], buffer.reward[idx], buffer.next_obs[idx], buffer.terminated[idx])
 
 
-# ---------------------------------------------------------------------------------------------------
-# One gradient update.
-# ---------------------------------------------------------------------------------------------------
+# --- One gradient update. --------------------------------------------------------------------------------------------
 
 class Learner(NamedTuple):
     params: dict         # name -> parameters
@@ -412,32 +318,24 @@ def update(args: Args, tx, learner: Learner, batch: Batch, key: jax.Array, do_po
     return learner, metrics, policy_metrics
 
 
-# ---------------------------------------------------------------------------------------------------
-# Training: init, collect, learn, chunk, evaluate, train.
-# ---------------------------------------------------------------------------------------------------
+# --- Training: init, collect, learn, chunk (with the non-finite guard), evaluate, train. ----------------------------
 
 class RunnerState(NamedTuple):
     learner: Learner
     obs_norm: simba.RSNormState
     buffer: Buffer
-    env_state: Any                     # batched EnvState of the training envs
+    env_state: Any           # batched EnvState of the training envs
     key: jax.Array
-    step: jax.Array                    # () int32 batched env steps so far; global step = step * num_envs
-    warmup_until: jax.Array            # () int32 batched env steps of warm-up: uniform-random actions, no updates
-    nonfinite_transitions: jax.Array   # () int32 transitions rejected by the buffer so far
-    nonfinite_env_steps: jax.Array     # () int32 env steps the env flagged info['nonfinite'] so far
-    error_step: jax.Array              # () int32 global step of the first rejected update, -1 if none
-    error: dict                        # quantity -> bool: which were non-finite at that update
+    step: jax.Array          # () int32 batched env steps so far; global step = step * num_envs
+    warmup_until: jax.Array  # () int32 batched env steps of warm-up: uniform-random actions, no updates
 
 
 class TrainFns(NamedTuple):
     init: Callable      # key -> RunnerState
-    warmup: Callable    # RunnerState -> RunnerState: the first warmup_chunks chunks (random actions, then learning)
-    chunk: Callable     # RunnerState -> (RunnerState, metrics)
+    chunk: Callable     # RunnerState -> (RunnerState, (metrics, nonfinite: quantity -> bool, the chunk undone if any))
     evaluate: Callable  # (RunnerState, key) -> metrics
-    train: Callable     # key -> (RunnerState, metrics of every chunk (warm-up included) and the final evaluation)
+    train: Callable     # key -> (RunnerState, metrics of every chunk and the final evaluation, nonfinite per chunk)
     num_chunks: int     # chunks to reach total_timesteps, warm-up included
-    warmup_chunks: int  # chunks until the warm-up has ended
     warmup_steps: int   # batched env steps of warm-up
 
 
@@ -448,36 +346,28 @@ def make_train(args: Args, env, eval_env=None) -> TrainFns:
     tx = optax.flatten(optax.adam(args.learning_rate))
     warmup_steps = math.ceil(args.learning_starts / num_envs)
     num_chunks = math.ceil(math.ceil(args.total_timesteps / num_envs) / args.steps_per_chunk)
-    warmup_chunks = min(num_chunks, math.ceil(warmup_steps / args.steps_per_chunk))
 
     def normalize(obs_norm, obs):
         return simba.rsnorm_apply(obs_norm, obs, clip=args.obs_clip) if args.obs_norm else obs
 
-    @seed_by_seed
+    @simba.seed_by_seed  # under a vmap over seeds, one seed after another (a CPU deadlock otherwise)
     def init_learner(key):
         params = init_params(key, args, obs_size, action_size)
         return Learner(params, {name: params[name] for name in TARGET_NETWORKS},
                        {name: tx.init(p) for name, p in params.items()})
 
-    # what the non-finite guard checks: the metrics of one abstract update, and every network
-    example = Batch(jnp.zeros((1, obs_size)), jnp.zeros((1, action_size)), jnp.zeros(1), jnp.zeros((1, obs_size)),
-                    jnp.zeros(1))
-    guarded = guard_names(functools.partial(update, args, tx), init_learner, example, jax.random.PRNGKey(0),
-                          jnp.bool_(True))
-
     def init(key):
         k_params, k_env, k_state = jax.random.split(key, 3)
-        zero = jnp.zeros((), jnp.int32)
         return RunnerState(
             learner=init_learner(k_params), obs_norm=simba.rsnorm_init(obs_size),
             buffer=buffer_init(args.buffer_size, obs_size, action_size),
-            env_state=jax.vmap(env.reset)(jax.random.split(k_env, num_envs)), key=k_state, step=zero,
-            warmup_until=zero + warmup_steps, nonfinite_transitions=zero, **guard_init(guarded))
+            env_state=jax.vmap(env.reset)(jax.random.split(k_env, num_envs)), key=k_state,
+            step=jnp.zeros((), jnp.int32), warmup_until=jnp.asarray(warmup_steps, jnp.int32))
 
     def collect(state: RunnerState, key):
         """One batched env step (uniform-random actions in the warm-up) into the buffer; RSNorm updated."""
         obs = state.env_state.obs
-        obs_norm = rsnorm_update_finite(state.obs_norm, obs)
+        obs_norm = simba.rsnorm_update_finite(state.obs_norm, obs)
         k_random, k_noise = jax.random.split(key)
         action = jnp.where(state.step < state.warmup_until,
                            jax.random.uniform(k_random, (num_envs, action_size), minval=-1.0, maxval=1.0),
@@ -487,138 +377,90 @@ def make_train(args: Args, env, eval_env=None) -> TrainFns:
         buffer, dropped = buffer_add(state.buffer, obs, action, env_state.reward, env_state.final_obs,
                                      env_state.terminated)
         state = state._replace(obs_norm=obs_norm, buffer=buffer, env_state=env_state, step=state.step + 1)
-        return count_nonfinite(state, env_state, dropped), episode_stats(env_state)
+        return state, (episode_stats(env_state), dropped)
 
     def learn(state: RunnerState, index):
-        """Update number `index` of the chunk on a fresh minibatch; the warm-up's are undone (`iteration`)."""
+        """Update number `index` of the chunk on a fresh minibatch (the warm-up's are undone in `chunk`)."""
         key, k_batch, k_update = jax.random.split(state.key, 3)
         batch = buffer_sample(state.buffer, k_batch, args.batch_size, args.recent_fraction, args.recent_window)
         batch = batch._replace(obs=normalize(state.obs_norm, batch.obs),
                                next_obs=normalize(state.obs_norm, batch.next_obs))
         do_policy = index % args.policy_frequency == 0  # from the scan index, so unbatched under vmap
         learner, metrics, policy_metrics = update(args, tx, state.learner, batch, k_update, do_policy)
-        after_warmup = state.step >= state.warmup_until  # then the buffer holds >= learning_starts transitions
-        state, accepted, nonfinite = nonfinite_guard(args, state._replace(key=key, learner=learner),
-                                                     {**metrics, **policy_metrics}, after_warmup)
-        return state, (metrics, policy_metrics, accepted, do_policy & accepted, nonfinite)
+        return state._replace(key=key, learner=learner), (metrics, policy_metrics, do_policy)
 
     def chunk(state: RunnerState):
-        """steps_per_chunk iterations of collect + updates_per_step updates -> (state, the chunk's metrics)."""
+        """steps_per_chunk iterations of collect + updates_per_step updates -> (state, (metrics, nonfinite)). The guard:
+        a loss non-finite after the warm-up or a non-finite parameter puts the learner back to the chunk's start."""
         def iteration(state, i):
             key, k_collect = jax.random.split(state.key)
-            state, episodes = collect(state._replace(key=key), k_collect)
-            indices = i * args.updates_per_step + jnp.arange(args.updates_per_step)
+            state, stats = collect(state._replace(key=key), k_collect)
             learner = state.learner
-            state, updates = jax.lax.scan(learn, state, indices)
+            state, updates = jax.lax.scan(learn, state, i * args.updates_per_step + jnp.arange(args.updates_per_step))
             # the warm-up's updates are undone once per iteration (state.step is the same for all of its updates)
-            after_warmup = state.step >= state.warmup_until
-            state = state._replace(learner=jax.tree.map(lambda new, old: jnp.where(after_warmup, new, old),
+            counted = state.step >= state.warmup_until  # then the buffer holds >= learning_starts transitions
+            state = state._replace(learner=jax.tree.map(lambda new, old: jnp.where(counted, new, old),
                                                         state.learner, learner))
-            return state, (episodes, updates)
+            return state, (stats, updates, counted)
 
-        learner_at_start = state.learner
-        state, (episodes, (metrics, policy_metrics, accepted, policy_accepted, nonfinite)) = jax.lax.scan(
+        start = state.learner
+        state, ((episodes, dropped), (metrics, policy_metrics, do_policy), counted) = jax.lax.scan(
             iteration, state, jnp.arange(args.steps_per_chunk))
-        state, kept = params_guard(args, learner_at_start, state, ~nonfinite)
-        return state, {**chunk_metrics(state, episodes, nonfinite),
-                       **{k: _masked_mean(v, accepted & kept) for k, v in metrics.items()},
-                       **{k: _masked_mean(v, policy_accepted & kept) for k, v in policy_metrics.items()}}
+        counted = jnp.broadcast_to(counted[:, None], do_policy.shape)  # per update: (steps_per_chunk, updates_per_step)
+        losses = {**metrics, **policy_metrics}  # policy_metrics are zeros where not do_policy
+        nonfinite = {k: jnp.any(~jnp.isfinite(v) & counted) for k, v in losses.items()}
+        nonfinite |= {f"params/{k}": ~jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(p)]))
+                      for k, p in state.learner.params.items()}
+        undo = jnp.any(jnp.stack(list(nonfinite.values())))
+        state = state._replace(learner=jax.tree.map(lambda old, new: jnp.where(undo, old, new), start, state.learner))
+        return state, ({**episode_metrics(episodes), "charts/nonfinite_transitions": jnp.sum(dropped).astype(float),
+                        **{k: jnp.mean(v, where=counted) for k, v in metrics.items()},  # NaN where none counted
+                        **{k: jnp.mean(v, where=counted & do_policy) for k, v in policy_metrics.items()}}, nonfinite)
 
     def evaluate(state: RunnerState, key: jax.Array) -> dict:
-        """num_eval_envs episodes with a^0 = 0 (--no-eval-deterministic: sampled a^0); see evaluate_episodes."""
+        """num_eval_envs episodes with a^0 = 0 (--no-eval-deterministic: sampled a^0); see evaluate_policy."""
         actor, obs_norm = state.learner.params["actor"], state.obs_norm
 
         def policy(obs, key):
             shape = obs.shape[:-1] + (action_size,)
             a0 = jnp.zeros(shape) if args.eval_deterministic else flow_noise(key, shape)
             return flow_action(actor, normalize(obs_norm, obs), a0, args.flow_steps)
-        return evaluate_episodes(args, eval_env, policy, key)
-
-    def warmup(state: RunnerState) -> RunnerState:
-        return jax.lax.scan(lambda s, _: (chunk(s)[0], None), state, None, length=warmup_chunks)[0]
+        return evaluate_policy(eval_env, policy, key, args.num_eval_envs, args.eval_max_steps)
 
     def train(key: jax.Array):
-        """init, then num_chunks chunks (the first warmup_chunks of them are the warm-up), then evaluate."""
+        """init, then num_chunks chunks (the warm-up's first), then evaluate; jax.vmap(train) trains seeds at once."""
         k_init, k_eval = jax.random.split(key)
-        state, metrics = jax.lax.scan(lambda s, _: chunk(s), init(k_init), None, length=num_chunks)
-        return state, {**metrics, **evaluate(state, k_eval)}
+        state, (metrics, nonfinite) = jax.lax.scan(lambda s, _: chunk(s), init(k_init), None, length=num_chunks)
+        return state, {**metrics, **evaluate(state, k_eval)}, nonfinite
 
-    return TrainFns(init, warmup, chunk, evaluate, train, num_chunks, warmup_chunks, warmup_steps)
+    return TrainFns(init, chunk, evaluate, train, num_chunks, warmup_steps)
 
 
 # ====================== infrastructure: a learner may skip everything below this line ======================
 #
-# How the four scripts (flowrl.py, snqf.py, sac.py, ppo.py) run; everything below is the same code in each of
-# them, bar the arguments' checks (tests/test_layout.py):
-#   * One iteration is one batched env step of num_envs envs, its buffer write and updates_per_step updates
-#     (ppo.py: a rollout of num_steps steps, GAE and update_epochs x num_minibatches updates). `chunk` is one
-#     jitted lax.scan over steps_per_chunk iterations (ppo.py: iterations_per_chunk); `train` composes init,
-#     chunks and evaluate in pure JAX (jax.vmap(train) trains seeds in parallel; so does --num-seeds).
-#   * The off-policy scripts' warm-up lives inside `chunk`: the first learning_starts env steps act uniformly at
-#     random and their updates are undone (one select over the learner per batched step, not per update), so a
-#     single compiled program steps the training envs (MJX compiles slowly). The delayed-update schedule is read
-#     off the scan indices, not the state, so lax.cond stays a real branch under vmap; hence steps_per_chunk *
-#     updates_per_step must be a multiple of policy_frequency.
-#   * --num-devices: several seeds are split over local devices with jax.shard_map (each device runs its
-#     seeds' whole chunk, no communication); one seed's training envs are split with sharding
-#     annotations and XLA partitions the env step (`batched`). Results equal the one-device run's.
-#   * Non-finite guards: transitions with a non-finite obs/action/reward/next_obs are not written to a replay
-#     buffer (they go to a scratch row) and are counted; RSNorm skips a batch holding a non-finite observation;
-#     a chunk in which an update yields a non-finite loss (`nonfinite_guard`, per update: a check of its
-#     losses) or that ends with a non-finite parameter is undone as a whole (`params_guard`, once per chunk:
-#     the learner, parameters and optimiser state, goes back to the chunk's start), the step and quantity are
-#     recorded, and the Python loop stops (exit code 1) without checkpointing, so the last checkpoint holds good
-#     parameters.
+# What only `run` and `__main__` call: argument checks, checkpoints, logging, devices, the Python loop; the same code
+# in the four scripts bar each one's own checks (tests/test_layout.py; the long notes: docs/ALGORITHMS.md 7). `chunk`
+# is one jitted lax.scan; --num-devices splits the seeds over local devices with jax.shard_map. Non-finite guards:
+# in `chunk`, above.
 
-EVAL_KEYS = ("eval/episodic_return", "eval/episodic_length", "eval/success_rate")
-
-
-# ---------------------------------------------------------------------------------------------------
-# Arguments: this script's checks, then those every script shares. They raise ValueError naming the flag.
-# ---------------------------------------------------------------------------------------------------
-
-# Fields a resumed run may change; every other field must match the checkpoint's.
-RESUMABLE_CHANGES = ("num_devices", "total_timesteps", "eval_every", "checkpoint_every",
-                     "time_limit", "save_buffer", "resume", "tensorboard", "track", "wandb_project_name",
-                     "compile_cache")
-# A configuration that runs in minutes on a 2-core CPU (docs/BENCHMARKS.md 7); printed at start on a CPU.
-CPU_DEMO = ("--num-envs 16 --updates-per-step 2 --batch-size 256 --steps-per-chunk 50 --hidden 64 --total-timesteps 30000 "
-            "--eval-every 10000")
+RESUMABLE_CHANGES = ("num_devices", "total_timesteps", "eval_every", "checkpoint_every", "time_limit", "save_buffer",
+                     "resume", "tensorboard", "track", "wandb_project_name")  # all other fields must stay on resume
+NOT_POSITIVE = ("seed", "num_devices", "eval_max_steps")  # the int fields that need not be positive
 
 
 def validate_args(args: Args) -> None:
     """Raise ValueError naming the offending flag, before any env is built or anything compiled."""
-    validate_shared_args(args, ("updates_per_step", "batch_size", "steps_per_chunk", "buffer_size", "recent_window",
-                                "policy_frequency", "flow_steps"))
-    _need(args.learning_starts >= 0, f"--learning-starts must be >= 0, got {args.learning_starts!r}")
-    _need(args.compute_dtype in ("float32", "bfloat16"),
-          f"--compute-dtype must be 'float32' or 'bfloat16', got {args.compute_dtype!r}")
-    _need(0.0 < args.target_update_rate <= 1.0,
-          f"--target-update-rate must lie in (0, 1], got {args.target_update_rate!r}")
-    _need(args.cfm_target in ("pretanh", "squashed"),
-          f"--cfm-target must be 'pretanh' or 'squashed', got {args.cfm_target!r}")
-    _need(args.cfm_reduction in ("sum", "mean"),
-          f"--cfm-reduction must be 'sum' or 'mean', got {args.cfm_reduction!r}")
-    _need(0.0 < args.action_eps < 1.0, f"--action-eps must lie in (0, 1), got {args.action_eps!r}")
-    _need(isinstance(args.recent_fraction, (int, float)) and 0.0 <= args.recent_fraction <= 1.0,
-          f"--recent-fraction must lie in [0, 1], got {args.recent_fraction!r}")
-    _need(args.batch_size <= args.buffer_size,
-          f"--batch-size ({args.batch_size}) exceeds --buffer-size ({args.buffer_size}): lower --batch-size "
-          "or raise --buffer-size")
-    _need(args.num_envs <= args.buffer_size,
-          f"--num-envs ({args.num_envs}) exceeds --buffer-size ({args.buffer_size}): one batched step must fit")
-    _need(args.learning_starts >= args.batch_size,
-          f"--learning-starts ({args.learning_starts}) is smaller than --batch-size ({args.batch_size}): the first "
-          "update would sample a batch from fewer transitions; raise --learning-starts or lower --batch-size")
-    _need(args.total_timesteps >= args.learning_starts,
-          f"--total-timesteps ({args.total_timesteps}) is smaller than --learning-starts ({args.learning_starts}): "
-          "raise --total-timesteps or lower --learning-starts")
-    _need((args.steps_per_chunk * args.updates_per_step) % args.policy_frequency == 0,
-          f"--steps-per-chunk * --updates-per-step ({args.steps_per_chunk} * {args.updates_per_step}) must be a "
-          f"multiple of --policy-frequency ({args.policy_frequency}): change --steps-per-chunk")
-    _need(math.isfinite(args.lam) and args.lam > 0, f"--lam must be a positive finite number, got {args.lam!r}")
-    # SNQF's own hyperparameters
-    _need(math.isfinite(args.alpha) and args.alpha > 0, f"--alpha must be a positive finite number, got {args.alpha!r}")
+    validate_shared_args(args)
+    _need(0 < args.target_update_rate <= 1, f"--target-update-rate must lie in (0, 1], got {args.target_update_rate}")
+    _need(0 < args.action_eps < 1, f"--action-eps must lie in (0, 1), got {args.action_eps}")
+    _need(0 <= args.recent_fraction <= 1, f"--recent-fraction must lie in [0, 1], got {args.recent_fraction}")
+    _need(args.batch_size <= args.buffer_size >= args.num_envs, "--batch-size and --num-envs must be <= --buffer-size")
+    _need(args.learning_starts >= args.batch_size, "--learning-starts must be >= --batch-size (the first minibatch)")
+    _need(args.total_timesteps >= args.learning_starts, "--total-timesteps must be >= --learning-starts")
+    _need(args.steps_per_chunk * args.updates_per_step % args.policy_frequency == 0,
+          "--steps-per-chunk * --updates-per-step must be a multiple of --policy-frequency (change --steps-per-chunk)")
+    _need(0 < args.lam < math.inf, f"--lam must be a positive finite number, got {args.lam}")
+    _need(0 < args.alpha < math.inf, f"--alpha must be a positive finite number, got {args.alpha}")
 
 
 def _flag(name: str) -> str:
@@ -630,216 +472,35 @@ def _need(ok, message: str) -> None:
         raise ValueError(message)
 
 
-def validate_shared_args(args: Args, positive: tuple = ()) -> None:
-    """The checks of the fields every script has, and that the fields `positive` are positive integers."""
-    positive = ("num_seeds", "total_timesteps", "num_envs") + tuple(positive) + (
-        "hidden", "expansion", "critic_blocks", "actor_blocks", "num_eval_envs", "eval_every", "checkpoint_every")
-    for name in positive:
-        value = getattr(args, name)
-        _need(isinstance(value, int) and value > 0, f"{_flag(name)} must be a positive integer, got {value!r}")
-    _need(args.impl in ("auto", "jax", "warp"), f"--impl must be 'auto', 'jax' or 'warp', got {args.impl!r}")
-    _need(args.impl != "warp" or importlib.util.find_spec("warp") is not None,
-          "--impl warp needs MuJoCo Warp, which is not installed: pip install -e '.[warp]' (or pass --impl jax)")
-    _need(isinstance(args.num_devices, int) and 0 <= args.num_devices <= jax.local_device_count(),
-          f"--num-devices must lie in [0, {jax.local_device_count()}] (the local devices; 0: all), "
-          f"got {args.num_devices!r}")
-    if args.num_seeds > 1:
-        _need(args.num_seeds % num_devices(args) == 0,
-              f"--num-seeds ({args.num_seeds}) must be a multiple of the number of devices ({num_devices(args)}): "
-              "every device trains the same number of seeds")
-    else:
-        _need(args.num_envs % num_devices(args) == 0,
-              f"--num-envs ({args.num_envs}) must be a multiple of the number of devices ({num_devices(args)}): "
-              "with one seed, every device steps the same number of its envs")
-    _need(args.eval_max_steps >= 0, f"--eval-max-steps must be >= 0, got {args.eval_max_steps!r}")
-    _need(isinstance(args.time_limit, (int, float)) and math.isfinite(args.time_limit) and args.time_limit >= 0,
-          f"--time-limit must be a finite number of seconds >= 0 (0: no limit), got {args.time_limit!r}")
-    if args.track:  # here, before any env is built or anything compiled; run() imports it again to log
-        try:
-            import wandb  # noqa: F401
-        except ImportError:
-            raise ValueError("--track needs Weights & Biases, which is not installed: pip install wandb "
-                             "(or leave out --track)") from None
-    _need(math.isfinite(args.learning_rate) and args.learning_rate > 0,
-          f"--learning-rate must be a positive finite number, got {args.learning_rate!r}")
-    _need(0.0 <= args.gamma <= 1.0, f"--gamma must lie in [0, 1], got {args.gamma!r}")
-    _need(args.network in NETWORKS, f"--network must be one of {sorted(NETWORKS)}, got {args.network!r}")
-    _need(args.obs_clip > 0, f"--obs-clip must be positive, got {args.obs_clip!r}")
+def validate_shared_args(args: Args) -> None:
+    """The checks every script shares: int fields positive (but NOT_POSITIVE), every Literal field one of its choices
+    (tyro checks the command line; this, Args made in code), the ranges of the shared fields."""
+    for field in dataclasses.fields(args):
+        value, choices = getattr(args, field.name), get_args(field.type) if get_origin(field.type) is Literal else None
+        _need(field.type is not int or field.name in NOT_POSITIVE or isinstance(value, int) and value > 0,
+              f"{_flag(field.name)} must be a positive integer, got {value!r}")
+        _need(choices is None or value in choices, f"{_flag(field.name)} must be one of {choices}, got {value!r}")
+    _need(args.impl != "warp" or importlib.util.find_spec("warp"), "--impl warp needs MuJoCo Warp: pip install .[warp]")
+    _need(0 <= args.num_devices <= jax.local_device_count(),
+          f"--num-devices must lie in [0, {jax.local_device_count()}] (0: all), got {args.num_devices}")
+    _need(args.num_seeds % num_devices(args) == 0,
+          f"--num-seeds ({args.num_seeds}) must be a multiple of the number of devices ({num_devices(args)})")
+    _need(args.eval_max_steps >= 0, f"--eval-max-steps must be >= 0, got {args.eval_max_steps}")
+    _need(0 <= args.time_limit < math.inf, f"--time-limit must be finite seconds >= 0 (0: none), got {args.time_limit}")
+    _need(0 < args.learning_rate < math.inf, f"--learning-rate must be positive and finite, got {args.learning_rate}")
+    _need(0 <= args.gamma <= 1, f"--gamma must lie in [0, 1], got {args.gamma}")
+    _need(args.obs_clip > 0, f"--obs-clip must be positive, got {args.obs_clip}")
+    try:  # before anything is built or compiled; run() imports it again to log
+        importlib.import_module("wandb") if args.track else None
+    except ImportError:
+        raise ValueError("--track needs Weights & Biases, which is not installed: pip install wandb (or leave out "
+                         "--track)") from None
 
 
-# ---------------------------------------------------------------------------------------------------
-# The non-finite guard, and the names of what it checks.
-# ---------------------------------------------------------------------------------------------------
+# --- Checkpoints: a safetensors file per seed; loading one runs no code and checks it before anything compiles. ---
 
-def _all_finite(tree) -> jax.Array:
-    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)]))
-
-
-def _masked_mean(values: jax.Array, mask: jax.Array) -> jax.Array:
-    """Mean of values where mask; NaN (a blank CSV cell) where there is none."""
-    count = jnp.sum(mask)
-    return jnp.sum(jnp.where(mask, values, 0.0)) / jnp.where(count > 0, count, jnp.nan)
-
-
-def guard_names(update_fn: Callable, init_learner: Callable, *inputs) -> list:
-    """What nonfinite_guard checks, read off one abstract update_fn(learner, *inputs) -> (learner, metrics, ...):
-    every metric's name, then params/<name> of every network."""
-    learner = jax.eval_shape(init_learner, jax.random.PRNGKey(0))
-    metrics = jax.eval_shape(update_fn, learner, *inputs)[1:]
-    names = sorted({name for returned in metrics for name in returned})
-    return names + [f"params/{name}" for name in sorted(learner.params)]
-
-
-def guard_init(names: list) -> dict:
-    """The guard's fields of a fresh RunnerState: nothing non-finite yet."""
-    zero = jnp.zeros((), jnp.int32)
-    return dict(nonfinite_env_steps=zero, error_step=zero - 1, error={name: jnp.zeros((), bool) for name in names})
-
-
-def nonfinite_guard(args: Args, state, metrics: dict, counted=True):
-    """Check one update's `metrics` (its losses, computed before the step) where it is `counted` (after the
-    warm-up; ppo.py: before the epochs stop); the first non-finite one's global step and quantities are recorded
-    (error_step, error). Nothing is undone here, so that no update selects over every parameter: params_guard
-    undoes the chunk that holds it.
-
-    Returns (state, accepted, nonfinite): whether the update counts and is finite, and whether it is non-finite."""
-    bad = {name: ~jnp.isfinite(v) for name, v in metrics.items()}
-    nonfinite = jnp.any(jnp.stack(list(bad.values()))) & counted
-    first = nonfinite & (state.error_step < 0)
-    state = state._replace(
-        error_step=jnp.where(first, state.step * args.num_envs, state.error_step),
-        error={name: jnp.where(first, bad[name], v) if name in bad else v for name, v in state.error.items()})
-    return state, ~nonfinite & counted, nonfinite
-
-
-def params_guard(args: Args, learner_at_start, state, keep: jax.Array):
-    """At the end of a chunk, once: the learner goes back to `learner_at_start`, the chunk's input, unless every
-    update's `keep` flag holds (its losses were finite, nonfinite_guard) and every parameter is finite (an update
-    with finite losses can still step to inf or NaN), so a chunk with a non-finite update is undone as a whole. A
-    non-finite parameter is recorded as nonfinite_guard records a loss (at the chunk's last global step unless an
-    earlier update of the chunk was recorded). The Python loop stops after a record without checkpointing, so no
-    non-finite value is kept or saved.
-
-    Returns (state, kept): kept is whether the chunk's updates stayed."""
-    keep = jnp.all(keep)
-    bad = {f"params/{name}": keep & ~_all_finite(p) for name, p in state.learner.params.items()}
-    failed = jnp.any(jnp.stack(list(bad.values())))
-    kept = keep & ~failed
-    learner = jax.tree.map(lambda start, end: jnp.where(kept, end, start), learner_at_start, state.learner)
-    first = failed & (state.error_step < 0)
-    return state._replace(
-        learner=learner,
-        error_step=jnp.where(first, state.step * args.num_envs, state.error_step),
-        error={name: v | bad[name] if name in bad else v for name, v in state.error.items()}), kept
-
-
-def rsnorm_update_finite(norm: simba.RSNormState, x: jax.Array) -> simba.RSNormState:
-    """simba.rsnorm_update with the batch x, skipped if x holds a non-finite value."""
-    ok = jnp.all(jnp.isfinite(x))
-    return jax.tree.map(lambda new, old: jnp.where(ok, new, old), simba.rsnorm_update(norm, x), norm)
-
-
-def count_nonfinite(state, env_state, dropped=None):
-    """`state` with the env steps that the env flagged info['nonfinite'] counted, and the transitions a replay
-    buffer rejected (`dropped`, the off-policy scripts)."""
-    state = state._replace(
-        nonfinite_env_steps=state.nonfinite_env_steps + jnp.sum(env_state.info["nonfinite"] > 0).astype(jnp.int32))
-    return state if dropped is None else state._replace(nonfinite_transitions=state.nonfinite_transitions + dropped)
-
-
-# ---------------------------------------------------------------------------------------------------
-# Seeds one at a time, episode statistics, and evaluation with Warp's shared buffers.
-# ---------------------------------------------------------------------------------------------------
-
-def seed_by_seed(init_fn: Callable) -> Callable:
-    """init_fn(key), but vmapped over seeds it builds one seed after another (lax.map) instead of batching them:
-    jax 0.10's CPU backend can deadlock on machines with few cores when one jitted program runs several batched
-    QRs, which the orthogonal initialiser uses (see simba.init_ensemble); `batched` initialises seeds one at a
-    time too."""
-    init_fn = jax.custom_batching.custom_vmap(init_fn)
-
-    @init_fn.def_vmap
-    def _(axis_size, in_batched, keys):
-        out = jax.lax.map(init_fn, keys)
-        return out, jax.tree.map(lambda _: True, out)
-    return init_fn
-
-
-def episode_stats(env_state) -> dict:
-    """Sums over the training envs of one batched env step: returns and lengths of the episodes that ended,
-    their number, how many of them ended by each termination cause, and the mean of every reward term."""
-    info = env_state.info
-    done = (env_state.terminated + env_state.truncated) > 0
-    return {
-        "return_sum": jnp.sum(jnp.where(done, info["episode_return"], 0.0)),
-        "length_sum": jnp.sum(jnp.where(done, info["episode_length"], 0.0)),
-        "episodes": jnp.sum(done),
-        **{f"{cause}_sum": jnp.sum(done & (info[cause] > 0)) for cause in TERMINATION_CAUSES},
-        **{f"reward_terms/{k}": jnp.mean(v) for k, v in info["terms"].items()},
-    }
-
-
-def chunk_metrics(state, stats: dict, nonfinite: jax.Array) -> dict:
-    """charts/* and reward_terms/* of a chunk from its stacked episode_stats, the state's non-finite counters and
-    the guard's per-update `nonfinite` flags."""
-    stats = dict(stats)
-    episodes = jnp.sum(stats.pop("episodes"))
-    per_episode = jnp.where(episodes > 0, episodes, jnp.nan)
-    counters = [name for name in ("nonfinite_transitions", "nonfinite_env_steps") if name in state._fields]
-    return {
-        "charts/episodic_return": jnp.sum(stats.pop("return_sum")) / per_episode,
-        "charts/episodic_length": jnp.sum(stats.pop("length_sum")) / per_episode,
-        "charts/episodes": episodes.astype(jnp.float32),
-        **{f"charts/{cause}_fraction": jnp.sum(stats.pop(f"{cause}_sum")) / per_episode
-           for cause in TERMINATION_CAUSES},
-        **{f"charts/{name}": getattr(state, name).astype(jnp.float32) for name in counters},
-        "charts/rejected_updates": jnp.sum(nonfinite).astype(jnp.float32),
-        **{k: jnp.mean(v) for k, v in stats.items()},
-    }
-
-
-def evaluate_episodes(args: Args, eval_env, policy: Callable, key: jax.Array) -> dict:
-    """num_eval_envs episodes of at most eval_max_steps steps (0: the env's episode length) with
-    policy(obs, key) -> action; only each env's first episode counts. Steps until all of them have ended."""
-    num_eval, eval_steps = args.num_eval_envs, args.eval_max_steps or eval_env.episode_length
-    k_reset, k_noise = jax.random.split(key)
-
-    def body(carry, k):
-        env_leaves, ret, length, success, finished = carry
-        env_state = with_shared(env_leaves)
-        env_state = jax.vmap(eval_env.step)(env_state, policy(env_state.obs, k))
-        live = ~finished
-        done = (env_state.terminated + env_state.truncated) > 0
-        ret = ret + jnp.where(live, env_state.reward, 0.0)
-        success = jnp.where(live & done, env_state.info["success"] > 0, success)
-        return (split_shared(env_state)[0], ret, length + live, success, finished | done), None
-
-    env_state = jax.vmap(eval_env.reset)(jax.random.split(k_reset, num_eval))
-    # Under a vmap over seeds the loop's predicate differs per seed, so jax.lax.while_loop batches its whole
-    # carry; the buffers that MJX's Warp Data shares among envs must not gain a seed axis (vmap_mapped), so
-    # they stay out of the carry: scratch space and constants, which every step rewrites or only reads.
-    env_leaves, with_shared = split_shared(env_state)
-    zeros = jnp.zeros(num_eval)
-    carry = (env_leaves, zeros, zeros, jnp.zeros(num_eval, bool), jnp.zeros(num_eval, bool))
-    keys = jax.random.split(k_noise, eval_steps)
-    # Stop once every env's first episode has ended: MJX steps are latency-bound at a few envs, and early
-    # in training episodes last tens of steps, not eval_steps.
-    _, (_, ret, length, success, finished) = jax.lax.while_loop(
-        lambda c: (c[0] < eval_steps) & ~jnp.all(c[1][-1]),
-        lambda c: (c[0] + 1, body(c[1], keys[c[0]])[0]), (jnp.zeros((), jnp.int32), carry))
-    success = jnp.where(finished, success, ret >= SUCCESS_RETURN)  # rewards are >= 0 on g1-window-v0
-    return dict(zip(EVAL_KEYS, (jnp.mean(ret), jnp.mean(length), jnp.mean(success.astype(jnp.float32)))))
-
-
-# ---------------------------------------------------------------------------------------------------
-# Checkpoints: one .npz per seed, numpy arrays and a JSON header (no pickle: loading one runs no code), written
-# atomically and checked against the RunnerState template (names, shapes, dtypes, finite values) before anything
-# is compiled. Identical in flowrl.py, snqf.py, sac.py and ppo.py (tests/test_checkpoint.py).
-# ---------------------------------------------------------------------------------------------------
-
-CHECKPOINT_FORMAT = "g1-checkpoint-2"  # g1-checkpoint-1 (ppo-g1-checkpoint-1) was a pickle, checkpoint.pkl
-CHECKPOINT_FILE = "checkpoint.npz"
-HEADER = "__header__"  # the member holding the JSON header (a 0-d str array); state arrays are named by key path
+CHECKPOINT_FORMAT, CHECKPOINT_FILE = "g1-checkpoint-3", "checkpoint.safetensors"  # 2: checkpoint.npz; 1: a pickle
+BUFFER = ".buffer."  # the replay buffer's tensors, which a checkpoint holds all or none of (--save-buffer)
 
 
 class CheckpointError(ValueError):
@@ -847,340 +508,160 @@ class CheckpointError(ValueError):
 
 
 def _named_leaves(tree) -> list:
-    """(key path, leaf) of every leaf, e.g. (".learner.params['actor']['head']['w']", array): the array names."""
+    """(key path, leaf) of every leaf, e.g. (".learner.params['actor']['head']['w']", array): the tensor names."""
     return [(jax.tree_util.keystr(path), leaf) for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]]
 
 
-def _optional(name: str) -> bool:
-    """The replay buffer's arrays, which a checkpoint holds all or none of (--save-buffer)."""
-    return name.startswith(".buffer.")
-
-
 def _finite(name: str, x: np.ndarray) -> bool:
-    """Whether x holds finite numbers only where a run never writes others: everywhere but the env state (the
-    simulator's own arrays) and the replay buffer's last row (the scratch row of rejected transitions)."""
-    if x.dtype.kind not in "fc" or name.startswith(".env_state"):
-        return True
-    return bool(np.all(np.isfinite(x[:-1] if _optional(name) and x.ndim else x)))
+    """Finite where a run never writes a non-finite value: all but the env state and the buffer's (scratch) last row."""
+    x = x[:-1] if name.startswith(BUFFER) and x.ndim else x
+    return x.dtype.kind not in "fc" or name.startswith(".env_state") or bool(np.all(np.isfinite(x)))
 
 
-def _write_npz(path: str, arrays: dict) -> None:
-    """An uncompressed .npz of `arrays` at `path`, as np.savez writes it but refusing object arrays; fsynced."""
-    with open(path, "wb") as f:
-        with zipfile.ZipFile(f, "w", zipfile.ZIP_STORED, allowZip64=True) as zf:
-            for name, x in arrays.items():
-                with zf.open(f"{name}.npy", "w", force_zip64=True) as member:
-                    np.lib.format.write_array(member, np.asarray(x), allow_pickle=False)
-        f.flush()
-        os.fsync(f.fileno())
-
-
-def save_checkpoint(path: str, args: Args, state: RunnerState, seed_index: int, run_names: list, global_step: int,
-                    replace: bool = True) -> str:
-    """Write seed `seed_index` of `state` (a leading seed axis on every leaf) to `path`: an .npz of its arrays,
-    named by key path, and a JSON header: format, script, args, seed_index, run_names, global_step and every
-    array's name, shape and dtype. The replay buffer's arrays only with --save-buffer. The file is written to
-    path + ".tmp" and fsynced, then renamed onto `path`; with replace=False the caller renames the returned
-    temporary path (save_checkpoints, once every seed's is written)."""
-    keep_buffer = getattr(args, "save_buffer", True)
-    arrays = {name: np.asarray(np.asarray(x)[seed_index]) for name, x in _named_leaves(jax.device_get(state))
-              if keep_buffer or not _optional(name)}
-    header = {"format": CHECKPOINT_FORMAT, "script": os.path.basename(__file__), "args": dataclasses.asdict(args),
-              "seed_index": int(seed_index), "run_names": list(run_names), "global_step": int(global_step),
-              "arrays": [[name, list(x.shape), x.dtype.str] for name, x in arrays.items()]}
-    tmp = f"{path}.tmp"
-    try:
-        _write_npz(tmp, {HEADER: np.array(json.dumps(header)), **arrays})
-        if replace:
-            os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
-    return tmp
-
-
-def save_checkpoints(paths: list, args: Args, state: RunnerState, run_names: list, global_step: int) -> None:
-    """Every seed's checkpoint (paths[i] for seed i): all written and fsynced first, then all renamed, so that a
-    run killed while writing them leaves the previous set whole (a kill between two renames, microseconds apart,
-    would leave seeds at two steps, which check_checkpoints refuses naming both)."""
-    host, tmps = jax.device_get(state), []
-    try:
-        for i, path in enumerate(paths):
-            tmps.append(save_checkpoint(path, args, host, i, run_names, global_step, replace=False))
-    except BaseException:
-        for tmp in tmps:
-            os.remove(tmp)
-        raise
-    for tmp, path in zip(tmps, paths):
-        os.replace(tmp, path)
-
-
-def _read_array(path: str, zf: zipfile.ZipFile, name: str, want=None) -> np.ndarray:
-    """Member `name` of the open .npz `zf` of file `path`, read without pickle: its npy header is parsed first
-    and, with `want` = (shape, dtype), checked before the data is read."""
-    try:
-        with zf.open(f"{name}.npy") as f:
-            version = np.lib.format.read_magic(f)
-            if version not in ((1, 0), (2, 0)):
-                raise ValueError(f"npy format version {version}")
-            read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else \
-                np.lib.format.read_array_header_2_0
-            shape, fortran_order, dtype = read_header(f)
-            if dtype.hasobject:
-                raise CheckpointError(f"{path}: {name} is an array of Python objects, which only pickle reads; "
-                                      "refused")
-            if want is not None and (tuple(shape), dtype) != (tuple(want[0]), want[1]):
-                raise CheckpointError(f"{path}: {name} is {dtype} {tuple(shape)}, but {os.path.basename(__file__)} "
-                                      f"with the checkpoint's args expects {want[1]} {tuple(want[0])}")
-            size = math.prod(shape) * dtype.itemsize
-            data = f.read(size)
-            if len(data) != size:
-                raise ValueError("its data is cut short")
-    except CheckpointError:
-        raise
-    except KeyError:
-        raise CheckpointError(f"{path}: no array {name}") from None
-    except Exception as e:  # noqa: BLE001 - zipfile, zlib and npy header errors alike mean a damaged file
-        raise CheckpointError(f"{path} is truncated or damaged ({name}: {type(e).__name__}: {e})") from None
-    array = np.frombuffer(data, dtype)
-    return array.reshape(shape[::-1]).T if fortran_order else array.reshape(shape)
+def save_checkpoints(paths: list, args: Args, state, run_names: list, global_step: int) -> None:
+    """Seed i of `state` (a leading seed axis on every leaf) to paths[i]: its tensors by key path (the buffer's only
+    with --save-buffer) and a JSON header (format, script, args, seed_index, run_names, global_step). All are written
+    to .tmp files and fsynced, then all renamed: a run killed meanwhile leaves the previous set whole."""
+    state = jax.device_get(state)
+    for i, path in enumerate(paths):
+        header = {"format": CHECKPOINT_FORMAT, "script": os.path.basename(__file__), "args": dataclasses.asdict(args),
+                  "seed_index": i, "run_names": list(run_names), "global_step": int(global_step)}
+        tensors = {k: np.asarray(np.asarray(x)[i]) for k, x in _named_leaves(state)
+                   if getattr(args, "save_buffer", True) or not k.startswith(BUFFER)}
+        safetensors.numpy.save_file(tensors, f"{path}.tmp", metadata={"header": json.dumps(header)})
+        with open(f"{path}.tmp", "rb") as f:
+            os.fsync(f.fileno())
+    for path in paths:
+        os.replace(f"{path}.tmp", path)
 
 
 def read_checkpoint(path: str) -> dict:
-    """The JSON header of one checkpoint of this script (see save_checkpoint), checked; no state array is read.
-    A pickle (checkpoint.pkl of an older version, or anything else) is refused unread."""
+    """The JSON header of one checkpoint of this script, checked; no tensor is read. Only safetensors files are read
+    (a pickle or an .npz of an older version is refused as any other file, by the header length it does not hold)."""
     script = os.path.basename(__file__)
     try:
-        with open(path, "rb") as f:
-            magic = f.read(4)
-        if magic[:1] == b"\x80":
-            raise CheckpointError(f"{path} is a pickle (a checkpoint.pkl of an older version?): unpickling can run "
-                                  f"any code the file carries, so {script} does not read it; resume from a "
-                                  f"{CHECKPOINT_FILE}")
-        if magic != b"PK\x03\x04":
-            raise CheckpointError(f"{path} is not a checkpoint of {script} (not an .npz file)")
-        with zipfile.ZipFile(path) as zf:
-            if f"{HEADER}.npy" not in zf.namelist():
-                raise CheckpointError(f"{path} is not a checkpoint of {script} (an .npz without {HEADER})")
-            text = _read_array(path, zf, HEADER)
-            members = [n[:-4] for n in zf.namelist() if n.endswith(".npy") and n != f"{HEADER}.npy"]
-    except CheckpointError:
-        raise
+        with safetensors.safe_open(path, "np") as f:
+            header = json.loads((f.metadata() or {}).get("header", "{}"))
     except FileNotFoundError:
         raise CheckpointError(f"{path}: no such file") from None
-    except OSError as e:
-        raise CheckpointError(f"{path}: cannot be read ({type(e).__name__}: {e})") from None
-    except Exception as e:  # noqa: BLE001 - whatever zipfile raises on a damaged archive
-        raise CheckpointError(f"{path} is truncated or damaged ({type(e).__name__}: {e})") from None
-    try:
-        header = json.loads(str(text)) if text.dtype.kind == "U" and text.shape == () else None
-    except ValueError:
-        header = None
-    if not isinstance(header, dict):
-        raise CheckpointError(f"{path} is not a checkpoint of {script} (its {HEADER} is not a JSON object)")
-    if header.get("format") != CHECKPOINT_FORMAT:
-        raise CheckpointError(f"{path} has format {header.get('format')!r}; {script} reads {CHECKPOINT_FORMAT!r}")
-    if header.get("script") != script:
-        raise CheckpointError(f"{path} is a checkpoint of {header.get('script')!r}, not of {script!r}")
-    types = {"args": dict, "seed_index": int, "run_names": list, "global_step": int, "arrays": list}
-    bad = [k for k, t in types.items() if not isinstance(header.get(k), t) or isinstance(header.get(k), bool)]
-    names = header.get("run_names")
-    if not bad and not (names and all(isinstance(n, str) and n not in ("", ".", "..") and os.path.basename(n) == n
-                                      for n in names)):
-        bad.append("run_names (directory names)")
-    if not bad and not (0 <= header["seed_index"] < len(names) and header["global_step"] >= 0):
-        bad.append("seed_index or global_step")
-    for entry in header["arrays"] if not bad else []:
-        try:
-            name, shape, dtype = entry
-            if not (isinstance(name, str) and isinstance(shape, list) and isinstance(dtype, str)
-                    and all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in shape)):
-                raise TypeError
-            np.dtype(dtype)
-        except Exception:  # noqa: BLE001 - not [name, shape, dtype]
-            bad.append(f"arrays (entry {str(entry)[:60]})")
-            break
-    if bad:
-        raise CheckpointError(f"{path}: its header lacks or mistypes {', '.join(bad)}")
-    if sorted(a[0] for a in header["arrays"]) != sorted(members):
-        raise CheckpointError(f"{path} is damaged: its header does not list the arrays it holds")
+    except Exception as e:  # noqa: BLE001 - safetensors', JSON's and the file system's errors alike
+        raise CheckpointError(f"{path} is not a checkpoint of {script} ({e}; an .npz or .pkl of an older version is "
+                              "never opened)") from None
+    header = header if isinstance(header, dict) else {}
+    if (header.get("format"), header.get("script")) != (CHECKPOINT_FORMAT, script):
+        raise CheckpointError(f"{path} is a checkpoint of {header.get('script')!r} in format {header.get('format')!r}"
+                              f", not of {script!r} in {CHECKPOINT_FORMAT!r}")
+    names, seed, step = header.get("run_names"), header.get("seed_index"), header.get("global_step")
+    if not (type(header.get("args")) is dict and type(names) is list and names and all(
+            type(n) is str and n not in ("", ".", "..") and os.path.basename(n) == n for n in names)
+            and type(seed) is int and 0 <= seed < len(names) and type(step) is int and step >= 0):
+        raise CheckpointError(f"{path}: its header lacks or mistypes args, run_names (directory names), seed_index or "
+                              "global_step")
     return header
 
 
 def check_resume_args(args: Args, saved: dict) -> None:
-    """Every field outside RESUMABLE_CHANGES must match; a field this script lacks (another script's
-    checkpoint) counts as a difference."""
-    missing = object()
-    diff = [f"{_flag(k)} (checkpoint {saved[k]!r}, now {getattr(args, k, 'absent')!r})"
-            for k in saved if k not in RESUMABLE_CHANGES and saved[k] != getattr(args, k, missing)]
-    diff += [f"{_flag(k)} (absent from the checkpoint)" for k in vars(args)
-             if k not in saved and k not in RESUMABLE_CHANGES]
-    if diff:
-        raise CheckpointError("--resume needs the checkpoint's arguments; these differ: " + ", ".join(diff))
+    """Every field outside RESUMABLE_CHANGES must match the checkpoint's (one absent on either side differs)."""
+    differ = [k for k in {**saved, **vars(args)}
+              if k not in RESUMABLE_CHANGES and saved.get(k, KeyError) != getattr(args, k, KeyError)]
+    if differ:
+        raise CheckpointError("--resume needs the checkpoint's arguments; these differ: " + ", ".join(
+            f"{_flag(k)} (checkpoint {saved.get(k, 'absent')!r}, now {getattr(args, k, 'absent')!r})" for k in differ))
 
 
 def check_checkpoints(path: str, args: Args | None = None) -> list:
-    """[(file, header)] of `path` and of its sibling seeds' checkpoints (<runs>/<run_name>/checkpoint.npz), in
-    seed order, checked to be one run's at one step, and `args` (unless None) against theirs (check_resume_args).
+    """[(file, header)] of `path` and of its sibling seeds' checkpoints (<runs>/<run_name>/CHECKPOINT_FILE) in seed
+    order, checked to be one run's at one step, and `args` (unless None) against theirs (check_resume_args).
     Reads headers only: __main__ calls it before building the env."""
-    first = read_checkpoint(path)
+    first, root = read_checkpoint(path), os.path.dirname(os.path.dirname(os.path.abspath(path)))
     if args is not None:
         check_resume_args(args, first["args"])
-    root = os.path.dirname(os.path.dirname(os.path.abspath(path)))
     found = []
     for i, name in enumerate(first["run_names"]):
-        sibling = os.path.join(root, name, CHECKPOINT_FILE)
-        file, header = (path, first) if i == first["seed_index"] else (sibling, read_checkpoint(sibling))
-        differ = [k for k in ("args", "run_names", "global_step") if header[k] != first[k]]
-        if differ or header["seed_index"] != i:
-            raise CheckpointError(f"{file} (seed {i} of {len(first['run_names'])}, global step "
-                                  f"{header['global_step']:,}) is not of the run and step of {path} (global step "
-                                  f"{first['global_step']:,}): {', '.join(differ or ['seed_index'])} not the same")
+        file = path if i == first["seed_index"] else os.path.join(root, name, CHECKPOINT_FILE)
+        header = first if file == path else read_checkpoint(file)
+        if differ := [k for k in ("args", "run_names", "global_step", "seed_index") if header[k] != (
+                i if k == "seed_index" else first[k])]:
+            raise CheckpointError(f"{file} (seed {i}, global step {header['global_step']:,}) is not of the run and "
+                                  f"step of {path} (global step {first['global_step']:,}): other {', '.join(differ)}")
         found.append((file, header))
     return found
 
 
-def load_checkpoints(path: str, template: RunnerState, args: Args | None = None):
-    """Load `path` and its sibling seeds' checkpoints (check_checkpoints) and stack them on the template's
-    structure (jax.eval_shape of the vmapped init: a leading seed axis). Every array must have the template's name,
-    shape and dtype and finite values (_finite); the replay buffer may be absent (zeros then). Headers are all
-    checked before any array is read, and arrays before anything is returned: a CheckpointError, and nothing
-    written, otherwise.
-
-    Returns (state, header of `path`, buffer_restored)."""
-    found = check_checkpoints(path, args)
-    expected = [(name, (tuple(s.shape[1:]), np.dtype(s.dtype))) for name, s in _named_leaves(template)]
-    want = dict(expected)
-    seeds = jax.tree.leaves(template)[0].shape[0]
-    if len(found) != seeds:
-        raise CheckpointError(f"{path} is one of {len(found)} seeds' checkpoints; {seeds} expected (--num-seeds)")
-    buffer = [name for name in want if _optional(name)]
-    has_buffer = True
-    for file, header in found:
-        listed = {a[0]: (tuple(a[1]), np.dtype(a[2])) for a in header["arrays"]}
-        with_buffer = any(name in listed for name in buffer)
-        missing = [name for name in want if name not in listed and (with_buffer or not _optional(name))]
-        unexpected = [name for name in listed if name not in want]
-        if missing or unexpected:
-            raise CheckpointError(f"{file} does not hold the arrays {os.path.basename(__file__)} with its args expects "
-                                  f"(missing: {', '.join(missing[:3]) or 'none'}; unexpected: "
-                                  f"{', '.join(unexpected[:3]) or 'none'})")
-        for name, (shape, dtype) in listed.items():
-            if (shape, dtype) != want[name]:
-                raise CheckpointError(f"{file}: {name} is {dtype} {shape}, but {os.path.basename(__file__)} with the "
-                                      f"checkpoint's args expects {want[name][1]} {want[name][0]}")
-        has_buffer = has_buffer and with_buffer
-    stacks = {}
-    for file, _ in found:
-        try:
-            with zipfile.ZipFile(file) as zf:
-                for name, shape_dtype in expected:
-                    if has_buffer or not _optional(name):
-                        x = _read_array(file, zf, name, shape_dtype)
-                        if not _finite(name, x):
-                            raise CheckpointError(f"{file}: {name} holds a non-finite value (NaN or inf), which a "
-                                                  "run never checkpoints")
-                        stacks.setdefault(name, []).append(x)
-        except (OSError, zipfile.BadZipFile) as e:
-            raise CheckpointError(f"{file} is truncated or damaged ({type(e).__name__}: {e})") from None
-    stacked = {name: np.stack(xs) if len(xs) > 1 else xs[0][None] for name, xs in stacks.items()}
-    leaves = [jnp.asarray(stacked[name]) if name in stacked else jnp.zeros(s.shape, s.dtype)
-              for (name, _), s in zip(expected, jax.tree.leaves(template))]
+def load_checkpoints(path: str, template, args: Args | None = None):
+    """`path` and its sibling seeds' checkpoints (check_checkpoints) stacked on the template (jax.eval_shape of the
+    vmapped init). Each file's tensor names and shapes must be the template's (the buffer's may be absent: zeros
+    then), checked before any tensor is read; then each tensor's dtype, and that it is finite (_finite). Nothing is
+    written. Returns (state, header of `path`, buffer_restored)."""
+    found, script = check_checkpoints(path, args), os.path.basename(__file__)
+    files = [safetensors.safe_open(file, "np") for file, _ in found]
+    has_buffer = all(any(name.startswith(BUFFER) for name in f.keys()) for f in files)
+    for (file, _), f in zip(found, files):
+        held = {name: tuple(f.get_slice(name).get_shape()) for name in f.keys()}
+        want = {k: s.shape[1:] for k, s in _named_leaves(template)
+                if not k.startswith(BUFFER) or any(name.startswith(BUFFER) for name in held)}
+        if held != want:
+            name = min(set(held.items()) ^ set(want.items()))[0]  # the first tensor that differs
+            raise CheckpointError(f"{file}: {name} has shape {held.get(name, 'none (absent)')}, but {script} with the "
+                                  f"checkpoint's args expects {want.get(name, 'no such tensor')}")
+    leaves = []
+    for name, s in _named_leaves(template):
+        xs = [f.get_tensor(name) for f in files] if has_buffer or not name.startswith(BUFFER) else []
+        for (file, _), x in zip(found, xs):
+            if x.dtype != s.dtype:
+                raise CheckpointError(f"{file}: {name} is {x.dtype}, but {script} with the checkpoint's args expects "
+                                      f"{s.dtype}")
+            if not _finite(name, x):
+                raise CheckpointError(f"{file}: {name} holds a non-finite value (NaN or inf), which a run never saves")
+        leaves.append(jnp.asarray(np.stack(xs)) if xs else jnp.zeros(s.shape, s.dtype))
     return jax.tree.unflatten(jax.tree.structure(template), leaves), found[0][1], has_buffer
 
 
 def truncate_csv(path: str, global_step: int) -> int:
-    """Drop the rows of the CSV at `path` past `global_step` (a resumed run's checkpoint step): those a process
-    logged after its last checkpoint before it was stopped, which the resumed run logs again, and a row cut short.
-    Rewritten atomically, and only if a row goes. Returns the number of rows dropped."""
+    """Drop the rows of the CSV at `path` past `global_step` (a resumed run's checkpoint step), which the resumed run
+    logs again, and a row cut short; rewritten atomically. Returns the number of rows dropped."""
     if not os.path.exists(path):
         return 0
     with open(path, newline="") as f:
-        text = f.read()
-    rows = list(csv.reader(text.splitlines()))
-    if not rows or "global_step" not in rows[0]:
-        return 0
-    column = rows[0].index("global_step")
-    keep = [r for r in rows[1:] if len(r) == len(rows[0]) and r[column].isdigit() and int(r[column]) <= global_step]
-    if len(keep) == len(rows) - 1 and text.endswith("\n"):
-        return 0
-    tmp = f"{path}.tmp"
-    with open(tmp, "w", newline="") as f:
-        csv.writer(f).writerows([rows[0]] + keep)
+        rows = list(csv.reader(f))
+    keep = rows[:1] + [r for r in rows[1:] if len(r) == len(rows[0]) and r[0].isdigit() and int(r[0]) <= global_step]
+    with open(f"{path}.tmp", "w", newline="") as f:
+        csv.writer(f).writerows(keep)
         f.flush()
         os.fsync(f.fileno())
-    os.replace(tmp, path)
-    return len(rows) - 1 - len(keep)
+    os.replace(f"{path}.tmp", path)
+    return len(rows) - len(keep)
 
 
-# ---------------------------------------------------------------------------------------------------
-# TensorBoard event files, written without TensorBoard or TensorFlow: runs/<run_name>/events.out.tfevents.<unix
-# time>.<hostname> (CleanRL's SummaryWriter layout), one Event per metrics.csv row. Identical in flowrl.py,
-# snqf.py, sac.py and ppo.py (tests/test_tensorboard.py).
-# ---------------------------------------------------------------------------------------------------
-
-_CRC32C_TABLE = [functools.reduce(lambda c, _: (c >> 1) ^ (0x82F63B78 if c & 1 else 0), range(8), n)
-                 for n in range(256)]
-_FLOAT32_MAX = float(np.finfo(np.float32).max)
+def num_devices(args: Args) -> int:  # --num-devices resolved: 0 means every local device
+    return args.num_devices or jax.local_device_count()
 
 
-def crc32c(data: bytes) -> int:
-    """CRC-32C (Castagnoli: polynomial 0x82F63B78 reflected), table-driven; TFRecord's checksum."""
-    crc = 0xFFFFFFFF
-    for byte in data:
-        crc = _CRC32C_TABLE[(crc ^ byte) & 0xFF] ^ (crc >> 8)
-    return crc ^ 0xFFFFFFFF
+@functools.cache
+def batched(fns: TrainFns, devices: int = 1):
+    """init, chunk and evaluate over a leading seed axis (over_seeds), jitted, cached per make_train result; on
+    several local devices, jax.shard_map runs each device's own seeds, with no communication (hence check_vma off)."""
+    mesh = jax.sharding.Mesh(np.array(jax.local_devices()[:devices]), "seeds")
+
+    def split(f):
+        return over_seeds(f) if devices == 1 else jax.shard_map(
+            over_seeds(f), mesh=mesh, in_specs=jax.P("seeds"), out_specs=jax.P("seeds"), check_vma=False)
+    donate = () if jax.default_backend() == "cpu" else (0,)  # donation saves a copy of the state on GPU
+    return jax.jit(split(fns.init)), jax.jit(split(fns.chunk), donate_argnums=donate), jax.jit(split(fns.evaluate))
 
 
-def _varint(n: int) -> bytes:
-    out = bytearray()
-    while n > 0x7F:
-        out.append(n & 0x7F | 0x80)
-        n >>= 7
-    return bytes(out + bytes([n]))
-
-
-def _field(number: int, wire_type: int, payload: bytes) -> bytes:
-    """One protobuf field: its key, then the payload (length-prefixed for wire type 2)."""
-    return _varint(number << 3 | wire_type) + (_varint(len(payload)) if wire_type == 2 else b"") + payload
-
-
-def write_events(path: str, step: int, wall_time: float, scalars: dict, start_step: int = 0) -> None:
-    """Append one Event holding `scalars` (tag -> value; NaN, inf and values beyond float32 left out) at `step`
-    to the TensorBoard event file `path`. A new file starts with the file_version Event and a SessionLog START
-    at start_step + 1 (start_step: 0, or the checkpoint's step on --resume): TensorBoard's Python loaders then drop
-    the points past the checkpoint that an older file in the directory holds, as truncate_csv drops their rows
-    (its Rust loader drops those of a tag when the tag is logged again, at a step not past them).
-    The format (TensorFlow's core/util/event.proto, core/framework/summary.proto, core/lib/io/record_writer.cc):
-    TFRecords, each a uint64 little-endian length, the uint32 masked CRC-32C of those 8 bytes, the data, the
-    masked CRC-32C of the data (masked: ((crc >> 15) | (crc << 17)) + 0xa282ead8 mod 2^32), of serialised Event
-    protobufs: wall_time (field 1, double), step (2, int64) and one of file_version (3, string), summary (5,
-    Summary: repeated value (1) of Summary.Value: tag (1, string), simple_value (2, float)), session_log (7,
-    SessionLog: status (1, enum; START = 1))."""
-    def record(data: bytes) -> bytes:
-        masked = lambda b: (((c := crc32c(b)) >> 15 | c << 17) + 0xA282EAD8) & 0xFFFFFFFF
-        length = struct.pack("<Q", len(data))
-        return length + struct.pack("<I", masked(length)) + data + struct.pack("<I", masked(data))
-
-    wall = _field(1, 1, struct.pack("<d", wall_time))
-    values = b"".join(_field(1, 2, _field(1, 2, tag.encode()) + _field(2, 5, struct.pack("<f", value)))
-                      for tag, value in scalars.items() if abs(value) <= _FLOAT32_MAX)
-    events = [wall + _field(2, 0, _varint(step)) + _field(5, 2, values)]
-    if not os.path.exists(path) or os.path.getsize(path) == 0:
-        start = wall + _field(2, 0, _varint(start_step + 1)) + _field(7, 2, _field(1, 0, _varint(1)))
-        events = [wall + _field(3, 2, b"brain.Event:2"), start] + events
-    with open(path, "ab") as f:
-        f.write(b"".join(map(record, events)))
-
-
-# ---------------------------------------------------------------------------------------------------
-# The Python loop: logging, evaluation, checkpoints, the non-finite stop.
-# ---------------------------------------------------------------------------------------------------
-
-def _fmt(value) -> str:
-    value = float(value)
-    return "" if not math.isfinite(value) else repr(value)
+def over_seeds(f):
+    """jax.vmap over the leading seed axis of every leaf (with one seed: indexed away). MJX's Warp backend flattens
+    seeds x envs into one batch (benchmarks/warp_seeds_check.py); the buffers it shares among a batch's envs, fields
+    jax.vmap never maps (g1_window_env.vmap_mapped), go in as one copy (all seeds hold the same), come back copied."""
+    def g(*args):
+        n = jax.tree.leaves(args)[0].shape[0]
+        if n == 1:
+            return jax.tree.map(lambda x: x[None], f(*jax.tree.map(lambda x: x[0], args)))
+        out = jax.vmap(f)(*jax.tree.map(lambda x, mapped: x if mapped else x[0], args, vmap_mapped(args)))
+        return jax.tree.map(lambda x, mapped: x if mapped else jnp.broadcast_to(x, (n, *x.shape)), out,
+                            vmap_mapped(out))
+    return g
 
 
 def _nanmean(x) -> float:
@@ -1188,124 +669,33 @@ def _nanmean(x) -> float:
     return float(np.mean(x[np.isfinite(x)])) if np.isfinite(x).any() else float("nan")
 
 
-def num_devices(args: Args) -> int:
-    """--num-devices resolved: 0 means every local device."""
-    return args.num_devices or jax.local_device_count()
-
-
-def seed_mesh(args: Args):
-    """A one-axis mesh of the first num_devices local devices: "seeds" with several seeds, "envs" with one;
-    None for one device."""
-    n = num_devices(args)
-    return None if n == 1 else jax.sharding.Mesh(np.array(jax.local_devices()[:n]),
-                                                 ("seeds",) if args.num_seeds > 1 else ("envs",))
-
-
-def state_shardings(tree, mesh):
-    """Where each leaf of `tree` lives: on a "seeds" mesh split along the leading seed axis; on an "envs"
-    mesh the training envs (env_state's axis 1, after the seed axis) split and everything else replicated."""
-    named = lambda *spec: jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(*spec))
-    if mesh.axis_names == ("seeds",):
-        return jax.tree.map(lambda _: named("seeds"), tree)
-    shardings = jax.tree.map(lambda _: named(), tree)
-    if hasattr(tree, "env_state"):
-        shardings = shardings._replace(env_state=jax.tree.map(lambda _: named(None, "envs"), tree.env_state))
-    return shardings
-
-
-def place_seeds(tree, mesh):
-    """Put `tree` (leading seed axis) on the mesh's devices as state_shardings says (no-op without a mesh)."""
-    return tree if mesh is None else jax.device_put(tree, state_shardings(tree, mesh))
-
-
-@functools.cache
-def batched(fns: TrainFns, mesh=None):
-    """init, chunk and evaluate over a leading seed axis, jitted (cached per make_train result). The Python
-    loop of an off-policy script warms up through `chunk` (its first iterations act randomly): one compiled
-    program steps the envs.
-
-    With a "seeds" mesh, jax.shard_map gives every device the whole chunk (envs, buffer, updates) of its own
-    seeds, with no communication. With an "envs" mesh (one seed), the training envs are split over the devices
-    and the rest replicated; XLA partitions the env step (impl "jax" only). Results match one device."""
-    donate = () if jax.default_backend() == "cpu" else (0,)  # donation saves a copy of the state on GPU
-    init_one = jax.jit(fns.init)
-
-    def init(keys):  # seed by seed, not vmapped: see seed_by_seed
-        return place_seeds(jax.tree.map(lambda *x: jnp.stack(x), *[init_one(k) for k in keys]), mesh)
-
-    def split(f):
-        if mesh is None:
-            return f
-        if mesh.axis_names == ("seeds",):  # check_vma off: loop carries start unsharded; nothing communicates
-            spec = jax.sharding.PartitionSpec("seeds")
-            return jax.shard_map(f, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
-
-        def g(*args):  # keep a returned state split like the input, so the next call reuses this program
-            out = f(*args)
-            if isinstance(out, tuple) and hasattr(out[0], "env_state"):
-                out = (jax.lax.with_sharding_constraint(out[0], state_shardings(out[0], mesh)),) + out[1:]
-            return out
-        return g
-
-    return (init, jax.jit(split(over_seeds(fns.chunk)), donate_argnums=donate),
-            jax.jit(split(over_seeds(fns.evaluate))))
-
-
-def over_seeds(f):
-    """jax.vmap over the leading seed axis, which every leaf of the state carries; with one seed, index it away
-    instead. Under two vmaps (seeds x envs) MJX's Warp backend flattens both axes into one batch for its kernels;
-    benchmarks/warp_seeds_check.py checks that this gives the physics of one flat batch (docs/BENCHMARKS.md 4.4).
-    Warp's contact buffers, counters and index constants, shared by every env of that batch, are fields jax.vmap
-    never maps (g1_window_env.vmap_mapped): they go in as one copy (all seeds hold the same) and come back copied
-    to every seed."""
-    def g(*args):
-        n = jax.tree.leaves(args)[0].shape[0]
-        if n == 1:
-            return jax.tree.map(lambda x: x[None], f(*jax.tree.map(lambda x: x[0], args)))
-        args = jax.tree.map(lambda x, mapped: x if mapped else x[0], args, vmap_mapped(args))
-        out = jax.vmap(f)(*args)
-        return jax.tree.map(lambda x, mapped: x if mapped else jnp.broadcast_to(x, (n,) + x.shape),
-                            out, vmap_mapped(out))
-    return g
-
-
-def use_compile_cache(path: str) -> None:
-    """Store every program that takes XLA over a second (JAX's default threshold) to compile in `path`, and load it
-    from there in later runs; nothing if path is "". Called before the env is built, since its programs count too."""
-    if path:
-        jax.config.update("jax_compilation_cache_dir", os.path.expanduser(path))
-
-
-def run(args: Args, env, eval_env=None, fns: TrainFns | None = None, started: float | None = None) -> int:
-    """Train args.num_seeds seeds; returns the process exit code (1 after a non-finite update). charts/SPS
-    counts env steps per second of chunk time only (no evaluation or checkpoints), from the second chunk on.
-
-    `fns` may pass a make_train result to reuse its compiled code (tests); it must come from the same
-    env and args up to the loop-level fields (total_timesteps, eval/checkpoint cadence, resume). `started` is
-    the time.time() that --time-limit counts from (default: now); __main__ passes its own start, so that the
-    env build, checkpoint loading and compilation all count."""
+def run(args: Args, env, eval_env=None, fns: TrainFns | None = None, started: float | None = None,
+        startup: dict | None = None) -> int:
+    """Train args.num_seeds seeds; returns the exit code (1 after a non-finite chunk). `fns`: a make_train result of
+    the same env and args (bar the loop's fields) to reuse (tests); `started`: when --time-limit's clock started (the
+    process's start); `startup`: the seconds of the start-up's earlier parts, printed with the first row."""
+    started, startup, t0 = time.time() if started is None else started, dict(startup or {}), time.time()
     validate_args(args)
     fns = make_train(args, env, eval_env) if fns is None else fns
-    seeds = np.arange(args.seed, args.seed + args.num_seeds)
+    seeds, (init, chunk, evaluate) = np.arange(args.seed, args.seed + args.num_seeds), batched(fns, num_devices(args))
     keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds))
-    mesh = seed_mesh(args)
-    init, chunk, evaluate = batched(fns, mesh)
-
-    if args.resume:
-        # Every array checked against the template before anything is compiled or written.
+    if args.resume:  # every tensor checked against the template before anything is compiled or written
         state, saved, has_buffer = load_checkpoints(args.resume, jax.eval_shape(jax.vmap(fns.init), keys), args)
-        state = place_seeds(state, mesh)
-        run_names, global_step = saved["run_names"], saved["global_step"]
-        print(f"resumed {', '.join(run_names)} at global step {global_step:,}")
+        run_names, start = saved["run_names"], saved["global_step"]
+        print(f"resumed {', '.join(run_names)} at global step {start:,}")
         if not has_buffer and "warmup_until" in state._fields:  # refill the buffer in a warm-up; these steps count
             state = state._replace(warmup_until=state.step + fns.warmup_steps)
     else:
-        stamp = int(time.time())
-        run_names = [f"{args.exp_name}__{s}__{stamp}" for s in seeds]
-        state = init(keys)
-        global_step = 0
-    runs_root = os.path.dirname(os.path.dirname(os.path.abspath(args.resume))) if args.resume else "runs"
-    run_dirs = [os.path.join(runs_root, name) for name in run_names]
+        state, run_names, start = init(keys), [f"{args.exp_name}__{s}__{int(time.time())}" for s in seeds], 0
+    jax.block_until_ready(state)
+    startup["init"] = time.time() - t0  # init, its compile included, or the checkpoint's load
+    compiles = []  # (event, seconds) of JAX's compiles from here to the first row, which the start-up line sums up
+    listeners = (lambda event, secs, *_, **__: compiles.append((event, secs)),
+                 lambda event, *_, **__: compiles.append((event, 0.0)))
+    jax.monitoring.register_event_duration_secs_listener(listeners[0])
+    jax.monitoring.register_event_listener(listeners[1])
+    root = os.path.dirname(os.path.dirname(os.path.abspath(args.resume))) if args.resume else "runs"
+    run_dirs = [os.path.join(root, name) for name in run_names]
     for d in run_dirs:
         os.makedirs(d, exist_ok=True)
     params = jax.tree.map(lambda x: x[0], state.learner.params)
@@ -1313,134 +703,107 @@ def run(args: Args, env, eval_env=None, fns: TrainFns | None = None, started: fl
           + f" (total {simba.num_params(params):,})")
     if "warmup_until" in state._fields and int(state.warmup_until[0]) > int(state.step[0]):
         print(f"warm-up: uniform-random actions until global step {int(state.warmup_until[0]) * args.num_envs:,}")
-    if global_step >= args.total_timesteps:
-        print(f"nothing to do: the checkpoint is at {global_step:,} >= --total-timesteps {args.total_timesteps:,}")
-        return 0
-
-    csv_paths = [os.path.join(d, "metrics.csv") for d in run_dirs]
-    ckpt_paths = [os.path.join(d, CHECKPOINT_FILE) for d in run_dirs]
-    event_paths = [os.path.join(d, f"events.out.tfevents.{int(time.time())}.{socket.gethostname()}")
-                   for d in run_dirs]  # a new file per process; TensorBoard reads a directory's files in order
-    trackers = []
-    if args.track:  # one W&B run per seed, logging what metrics.csv gets (validate_args checked that wandb imports)
-        import wandb
-        trackers = [wandb.init(project=args.wandb_project_name, name=name, config=dataclasses.asdict(args), dir=d,
-                               reinit="create_new") for name, d in zip(run_names, run_dirs)]
-    fieldnames = None
-    if args.resume:  # rows logged after the checkpoint by the process that stopped: this run logs them again
-        dropped = [truncate_csv(path, global_step) for path in csv_paths]
-        if any(dropped):
-            print(f"dropped {max(dropped)} row(s) past global step {global_step:,} from metrics.csv")
-    if args.resume and os.path.exists(csv_paths[0]):
-        with open(csv_paths[0], newline="") as f:
-            fieldnames = next(csv.reader(f), None)
-    next_eval = (global_step // args.eval_every + 1) * args.eval_every
-    next_ckpt = (global_step // args.checkpoint_every + 1) * args.checkpoint_every
-    last_good = ckpt_paths[0] if args.resume else None
-    eval_metrics = {k: np.full(args.num_seeds, np.nan) for k in EVAL_KEYS}
-    last_return = np.full(args.num_seeds, np.nan)
-    timed_steps, timed_seconds, compiled = 0, 0.0, False
-    started = time.time() if started is None else started
-    deadline, finished = (started + args.time_limit if args.time_limit > 0 else math.inf), False
-    start_step = global_step
-
-    if jax.default_backend() == "cpu" and args.num_envs > 64:
-        print(f"note: jax runs on the CPU (no GPU found): at --num-envs {args.num_envs} every chunk takes many minutes "
-              f"here (2 cores step the G1 about 70 times a second). A run that ends in about 10 minutes:\n"
-              f"  python {os.path.basename(__file__)} {CPU_DEMO}")
-    print("compiling the training chunk, then running the first one (a GPU: 1-4 minutes; a CPU: 3-10 minutes)",
-          flush=True)
+    csv_paths, ckpt_paths = ([os.path.join(d, name) for d in run_dirs] for name in ("metrics.csv", CHECKPOINT_FILE))
+    if dropped := max(truncate_csv(path, start) for path in csv_paths):  # the stopped process's rows past it
+        print(f"dropped {dropped} row(s) past global step {start:,} from metrics.csv")
+    # On resume, the new event file's restart marker at start + 1 makes TensorBoard drop the points past the
+    # checkpoint that the stopped process's file holds, as truncate_csv drops their rows.
+    writers = [tensorboardX.SummaryWriter(d, purge_step=start + 1 if args.resume else None, flush_secs=5)
+               for d in run_dirs if args.tensorboard]
+    wandb = importlib.import_module("wandb") if args.track else None  # validate_args checked that it imports
+    trackers = [wandb.init(project=args.wandb_project_name, name=name, config=dataclasses.asdict(args), dir=d,
+                           reinit="create_new") for name, d in zip(run_names, run_dirs) if args.track]
+    next_eval, next_ckpt = ((start // n + 1) * n for n in (args.eval_every, args.checkpoint_every))
+    evals = {k: np.full(args.num_seeds, np.nan) for k in EVAL_KEYS}
+    step, timed_steps, timed_seconds, code, last_good = start, 0, 0.0, 0, args.resume
+    deadline, finished = started + (args.time_limit or math.inf), start >= args.total_timesteps  # (nothing to do)
+    print("compiling the training chunk (a GPU: 1-3 minutes, seconds from a warm cache; a CPU: 3-10 minutes)")
+    t_first = time.time()
     while not finished:
-        t0 = time.time()
-        state, metrics = chunk(state)
-        metrics = jax.device_get(metrics)
-        seconds = time.time() - t0
-        step = int(state.step[0]) * args.num_envs
-        if not compiled:
-            print(f"first chunk: {seconds:.0f} s, compilation included ({step - global_step:,} env steps per seed); "
-                  "one line per chunk from here", flush=True)
-        if compiled:  # SPS excludes the first chunk, which includes compilation
-            timed_steps, timed_seconds = timed_steps + step - global_step, timed_seconds + seconds
-        compiled, global_step = True, step
-        sps = timed_steps / timed_seconds if timed_seconds > 0 else float("nan")
-        metrics["charts/SPS"] = np.full(args.num_seeds, sps)
-        error_step = np.asarray(state.error_step)
-        finished = global_step >= args.total_timesteps or time.time() >= deadline
-        evaluated = global_step >= next_eval or finished
-        if evaluated:
+        t0, before = time.time(), step
+        state, out = chunk(state)
+        (metrics, nonfinite), step = jax.device_get(out), int(state.step[0]) * args.num_envs
+        if before > start:  # charts/SPS: env steps per second of chunk time, but the first chunk's (compilation)
+            timed_steps, timed_seconds = timed_steps + step - before, timed_seconds + time.time() - t0
+        metrics["charts/SPS"] = np.full(args.num_seeds, sps := timed_steps / timed_seconds if timed_seconds else np.nan)
+        finished = step >= args.total_timesteps or time.time() >= deadline
+        if evaluated := step >= next_eval or finished:
             eval_keys = jax.vmap(jax.random.fold_in)(jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds + 10**6)),
-                                                     jnp.full(args.num_seeds, global_step, jnp.uint32))
-            eval_metrics = jax.device_get(evaluate(state, place_seeds(eval_keys, mesh)))
-            while next_eval <= global_step:
-                next_eval += args.eval_every
-        if fieldnames is None:
-            fieldnames = ["global_step", "wall_time"] + sorted(metrics) + list(EVAL_KEYS)
+                                                     jnp.full(args.num_seeds, step, jnp.uint32))
+            evals = jax.device_get(evaluate(state, eval_keys))
+            next_eval = (step // args.eval_every + 1) * args.eval_every
+        fields = ["global_step", "wall_time"] + sorted(metrics) + list(EVAL_KEYS)  # metrics.csv's columns
+        metrics |= {k: v if evaluated else np.full(args.num_seeds, np.nan) for k, v in evals.items()}
         for i, path in enumerate(csv_paths):
-            row = {"global_step": global_step, "wall_time": repr(time.time())}
-            row.update({k: _fmt(v[i]) for k, v in metrics.items()})
-            row.update({k: _fmt(eval_metrics[k][i]) if evaluated else "" for k in EVAL_KEYS})
-            new_file = not os.path.exists(path)
+            row = {"global_step": step, "wall_time": repr(time.time()),
+                   **{k: repr(float(v[i])) if np.isfinite(v[i]) else "" for k, v in metrics.items()}}
             with open(path, "a", newline="") as f:
-                writer = csv.DictWriter(f, fieldnames=fieldnames, extrasaction="ignore")
-                if new_file:
+                writer = csv.DictWriter(f, fields, extrasaction="ignore")
+                if f.tell() == 0:  # a new file
                     writer.writeheader()
                 writer.writerow(row)
-            scalars = {k: float(row[k]) for k in fieldnames
-                       if k not in ("global_step", "wall_time") and row.get(k, "") != ""}  # the CSV's values
-            if args.tensorboard:
-                write_events(event_paths[i], global_step, float(row["wall_time"]), scalars, start_step)
+            scalars = {k: float(row[k]) for k in fields[2:] if row.get(k, "") != ""}  # the CSV's values
+            if writers:
+                for k, v in scalars.items():
+                    writers[i].add_scalar(k, v, step, walltime=float(row["wall_time"]))
+                writers[i].flush()
             if trackers:
-                trackers[i].log(scalars, step=global_step)
-        last_return = np.where(np.isfinite(metrics["charts/episodic_return"]), metrics["charts/episodic_return"],
-                               last_return)
-        eta = (args.total_timesteps - global_step) / sps if sps > 0 else float("nan")
-        print(f"step {global_step:>10,} | {sps:8,.0f} SPS | ETA {eta / 60:6.1f} min | "
-              f"train return {_nanmean(last_return):7.2f} | eval return {_nanmean(eval_metrics[EVAL_KEYS[0]]):7.2f} | "
-              f"success {_nanmean(eval_metrics[EVAL_KEYS[2]]):4.0%}", flush=True)
+                trackers[i].log(scalars, step=step)
+        print(f"step {step:>10,} | {sps:8,.0f} SPS | ETA {(args.total_timesteps - step) / sps / 60:6.1f} min | train "
+              f"return {_nanmean(metrics['charts/episodic_return']):7.2f} | eval return "
+              f"{_nanmean(evals[EVAL_KEYS[0]]):7.2f} | success {_nanmean(evals[EVAL_KEYS[2]]):4.0%}", flush=True)
+        if "compile" not in startup:  # from `started` to the first row; compile: tracing, lowering and XLA's
+            startup["compile"] = sum(s for e, s in compiles if e.startswith("/jax/core/compile/"))
+            startup["first chunk"] = time.time() - t_first - startup["compile"]
+            hits = sum(e == "/jax/compilation_cache/cache_hits" for e, _ in compiles)
+            print(f"start-up: first row after {time.time() - started:.0f} s (" + ", ".join(
+                f"{k} {v:.0f} s" for k, v in startup.items()) + f"; {hits} programs from the compile cache)")
+            jax.monitoring.unregister_event_duration_listener(listeners[0])
+            jax.monitoring.unregister_event_listener(listeners[1])
+        for i in np.flatnonzero(np.any(list(nonfinite.values()), 0)):
+            print(f"error: non-finite {', '.join(k for k in sorted(nonfinite) if nonfinite[k][i])} in the chunk ending "
+                  f"at global step {step:,} (seed {seeds[i]}); the chunk was undone, training stops here without "
+                  f"checkpointing. Last good checkpoint: {last_good or 'none'}", file=sys.stderr, flush=True)
+            finished, code = True, 1
+        if not code and (step >= next_ckpt or finished):
+            save_checkpoints(ckpt_paths, args, state, run_names, step)
+            last_good, next_ckpt = ckpt_paths[0], (step // args.checkpoint_every + 1) * args.checkpoint_every
+    for close in [w.close for w in writers] + [t.finish for t in trackers]:
+        close()
+    if not code and step < args.total_timesteps:
+        print(f"--time-limit of {args.time_limit:g} s reached at global step {step:,} of {args.total_timesteps:,}; "
+              f"continue with --resume {ckpt_paths[0]}")
+    elif not code:
+        print(f"done: {step - start:,} env steps per seed; runs in {', '.join(run_dirs)}")
+    return code
 
-        if (error_step >= 0).any():
-            errors = jax.device_get(state.error)
-            for i in np.flatnonzero(error_step >= 0):
-                names = [k for k in sorted(errors) if errors[k][i]]
-                print(f"error: non-finite {', '.join(names)} in the update at global step {int(error_step[i]):,} "
-                      f"(seed {seeds[i]}); the chunk that held it was undone, training stops here without "
-                      f"checkpointing. Last good checkpoint: {last_good or 'none'}", file=sys.stderr, flush=True)
-            return 1
-        if global_step >= next_ckpt or finished:
-            save_checkpoints(ckpt_paths, args, state, run_names, global_step)
-            last_good = ckpt_paths[0]
-            while next_ckpt <= global_step:
-                next_ckpt += args.checkpoint_every
-    if global_step < args.total_timesteps:
-        print(f"--time-limit of {args.time_limit:g} s reached at global step {global_step:,} of "
-              f"{args.total_timesteps:,}; continue with --resume {ckpt_paths[0]}")
-    for tracker in trackers:
-        tracker.finish()
-    print(f"done: {global_step - start_step:,} env steps per seed; runs in {', '.join(run_dirs)}")
-    return 0
+
+def process_start() -> float:
+    """The Unix time this process started (Linux's /proc; elsewhere: now)."""
+    try:
+        with open("/proc/self/stat") as stat, open("/proc/uptime") as uptime:
+            ticks = int(stat.read().rsplit(")", 1)[1].split()[19])  # field 22, starttime, in clock ticks
+            return time.time() - float(uptime.read().split()[0]) + ticks / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return time.time()
 
 
 if __name__ == "__main__":
-    started = time.time()
+    started, t_main = process_start(), time.time()  # JAX's persistent compilation cache, shared by the scripts:
+    jax.config.update("jax_compilation_cache_dir",
+                      os.path.expanduser(os.environ.get("JAX_COMPILATION_CACHE_DIR", "~/.cache/flowrl-g1/jax")))
     args = tyro.cli(Args)
     try:
         validate_args(args)
-        if args.resume:  # the checkpoints' headers and args, before the env build (arrays: in run, before compiling)
+        if args.resume:  # the checkpoints' headers and args, before the env build (tensors: in run, before compiling)
             check_checkpoints(args.resume, args)
     except ValueError as e:
         sys.exit(f"{os.path.basename(__file__)}: {e}")
-    use_compile_cache(args.compile_cache)
-    from g1_window_env import EnvConfig, G1WindowEnv
-
-    seeds_per_device = max(1, args.num_seeds // num_devices(args))
+    seeds_per_device, t_env = args.num_seeds // num_devices(args), time.time()  # a device's seeds: one env batch
     env = G1WindowEnv(EnvConfig(impl=args.impl), num_envs=args.num_envs * seeds_per_device)
     eval_env = G1WindowEnv(EnvConfig(impl=args.impl), num_envs=args.num_eval_envs * seeds_per_device)
-    if env.impl == "warp" and num_devices(args) > 1 and args.num_seeds == 1:
-        sys.exit(f"{os.path.basename(__file__)}: splitting one seed's envs over devices needs --impl jax (XLA "
-                 "cannot partition the Warp backend's kernels); with Warp, give each device whole seeds "
-                 "(--num-seeds a multiple of --num-devices)")
+    startup = {"imports": t_main - started, "args": t_env - t_main, "env": time.time() - t_env}
     try:
-        code = run(args, env, eval_env, started=started)
+        sys.exit(run(args, env, eval_env, started=started, startup=startup))
     except CheckpointError as e:
         sys.exit(f"{os.path.basename(__file__)}: {e}")
-    sys.exit(code)

@@ -1,25 +1,25 @@
 """Checkpoint and policy-file sizes and save/load times of flowrl.py (docs/BENCHMARKS.md 6), on the CPU.
 
     python benchmarks/checkpoint_bench.py sizes                       # every script at its defaults, from shapes
-    python benchmarks/checkpoint_bench.py time toy --before a121c23   # measured: tests/test_flowrl.py's toy config
-    python benchmarks/checkpoint_bench.py time 100000 --before a121c23  # the G1 env (impl jax), defaults, that buffer
+    python benchmarks/checkpoint_bench.py time toy                    # measured: tests/test_flowrl.py's toy config
+    python benchmarks/checkpoint_bench.py time 100000 --before 92382ac  # the G1 env (impl jax), defaults, that buffer
 
 `sizes` sums the array bytes of each script's RunnerState template (jax.eval_shape of make_train(Args(),
-env).init, G1 env impl "jax", nothing compiled), by field, and of the policy file's arrays (actor and normaliser).
-`time` fills the template of one seed with random float32 (zeros elsewhere), then saves it `--reps` times with
-this checkout's save_checkpoint (.npz) and, with `--before REV`, with save_checkpoint of flowrl.py at git revision
-REV (a pickle, before the .npz format), alternately, then loads each back `--reps` times (this checkout:
-load_checkpoints with every check; before: pickle.load and its load_checkpoints). Save times include the fsync.
-Prints one JSON line.
+env).init, G1 env impl "jax", nothing compiled), by field, and of the policy file's tensors (actor and normaliser).
+`time` fills the template of one seed with random float32 (zeros elsewhere), then saves it `--reps` times with this
+checkout's save_checkpoints (checkpoint.safetensors) and loads it back `--reps` times with its load_checkpoints
+(every check: names, shapes, dtypes, finite values). With `--before REV`, flowrl.py at git revision REV does the same
+with its own template, save_checkpoints and load_checkpoints, alternately with this checkout's: REV must have
+save_checkpoints(paths, args, state, run_names, global_step), as the .npz checkpoints of 92382ac (issue 22) do. Save
+times include the fsync. The policy file is written as tools/render.py --export-policy writes it. Prints one JSON
+line.
 """
 
 import argparse
-import dataclasses
 import importlib
 import json
 import math
 import os
-import pickle
 import statistics
 import subprocess
 import sys
@@ -32,6 +32,7 @@ sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
+import safetensors.numpy  # noqa: E402
 
 import flowrl  # noqa: E402
 
@@ -71,70 +72,52 @@ def before_module(rev: str):
     return importlib.import_module("flowrl_before")
 
 
-def timed(f, reps):
-    out = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        f()
-        out.append(round(time.perf_counter() - t0, 4))
-    return out
+def timed(f) -> float:
+    t0 = time.perf_counter()
+    f()
+    return round(time.perf_counter() - t0, 4)
 
 
 def time_saves(config: str, reps: int, rev: str | None) -> None:
     if config == "toy":  # tests/test_flowrl.py's TOY
         from toy_env import ToyBandit
-        args = flowrl.Args(num_envs=16, updates_per_step=4, batch_size=128, steps_per_chunk=25, buffer_size=20_000,
-                           learning_starts=256, total_timesteps=4000, hidden=64, num_eval_envs=8)
+        kwargs = dict(num_envs=16, updates_per_step=4, batch_size=128, steps_per_chunk=25, buffer_size=20_000,
+                      learning_starts=256, total_timesteps=4000, hidden=64, num_eval_envs=8)
         env = ToyBandit()
     else:
         from g1_window_env import EnvConfig, G1WindowEnv
-        args = flowrl.Args(buffer_size=int(config))
-        env = G1WindowEnv(EnvConfig(impl="jax"), num_envs=args.num_envs)
-    template = jax.eval_shape(jax.vmap(flowrl.make_train(args, env).init), jax.random.PRNGKey(0)[None])
+        kwargs = dict(buffer_size=int(config))
+        env = G1WindowEnv(EnvConfig(impl="jax"), num_envs=flowrl.Args().num_envs)
+    mods = {"now": flowrl, **({"before": before_module(rev)} if rev else {})}
     rng = np.random.default_rng(0)
-    state = jax.tree.map(lambda s: rng.standard_normal(s.shape, np.float32) if np.dtype(s.dtype) == np.float32
-                         else np.zeros(s.shape, s.dtype), template)
-    result = {"config": config, "array_bytes": sum(x.nbytes for x in jax.tree.leaves(state))}
+    result, cases, states = {"config": config}, {}, {}
     with tempfile.TemporaryDirectory(dir=".") as folder:
-        npz, pkl = os.path.join(folder, "r", "checkpoint.npz"), os.path.join(folder, "r", "checkpoint.pkl")
-        os.makedirs(os.path.dirname(npz))
-        old = before_module(rev) if rev else None
-
-        def load_old():
-            with open(pkl, "rb") as f:
-                old.load_checkpoints(pkl, template, pickle.load(f))
-        saves = {"npz": lambda: flowrl.save_checkpoint(npz, args, state, 0, ["r"], 0),
-                 "pickle": lambda: old.save_checkpoint(pkl, args, state, 0, ["r"], 0)}
-        loads = {"npz": lambda: flowrl.load_checkpoints(npz, template), "pickle": load_old}
-        formats = ["npz", "pickle"] if rev else ["npz"]
-        for fmt in formats:
-            result[fmt] = dict(save_s=[], load_s=[])
-        for _ in range(reps):  # alternating, so that both see the same state of a shared machine's disk
-            for fmt in formats:
-                result[fmt]["save_s"] += timed(saves[fmt], 1)
-        for _ in range(reps):
-            for fmt in formats:
-                result[fmt]["load_s"] += timed(loads[fmt], 1)
-        for fmt, path in (("npz", npz), ("pickle", pkl)):
-            if fmt in result:
-                result[fmt]["bytes"] = os.path.getsize(path)
-                os.remove(path)
-        # Policy files: the .npz that tools/render.py --export-policy writes, and the pickle it wrote before.
-        named = [(k, np.asarray(x[0])) for k, x in flowrl._named_leaves(state)]
-        arrays = {k: x for k, x in named if k in policy_names(dict(named))}
-        header = {"format": "g1-policy-2", "script": "flowrl.py", "args": dataclasses.asdict(args), "global_step": 0,
-                  "run_name": "r", "arrays": [[k, list(x.shape), x.dtype.str] for k, x in arrays.items()]}
-        flowrl._write_npz(os.path.join(folder, "policy.npz"), {flowrl.HEADER: np.array(json.dumps(header)), **arrays})
-        result["policy_npz_bytes"] = os.path.getsize(os.path.join(folder, "policy.npz"))
-        actor = jax.tree.map(lambda x: np.asarray(x[0]), state.learner.params["actor"])
-        old_policy = {"format": "g1-policy-1", "script": "flowrl.py", "args": dataclasses.asdict(args),
-                      "global_step": 0, "run_name": "r", "actor": actor,
-                      "obs_norm": {k: np.asarray(v[0]) for k, v in state.obs_norm._asdict().items()}}
-        result["policy_pickle_bytes"] = len(pickle.dumps(old_policy, protocol=pickle.HIGHEST_PROTOCOL))
-    for fmt in ("npz", "pickle"):
-        if fmt in result:
-            result[fmt]["median_save_s"] = statistics.median(result[fmt]["save_s"])
-            result[fmt]["median_load_s"] = statistics.median(result[fmt]["load_s"])
+        for label, mod in mods.items():
+            args = mod.Args(**kwargs)
+            template = jax.eval_shape(jax.vmap(mod.make_train(args, env).init), jax.random.PRNGKey(0)[None])
+            state = states[label] = jax.tree.map(lambda s: rng.standard_normal(s.shape, np.float32)
+                                                 if np.dtype(s.dtype) == np.float32 else np.zeros(s.shape, s.dtype),
+                                                 template)
+            path = os.path.join(folder, label, "r", mod.CHECKPOINT_FILE)
+            os.makedirs(os.path.dirname(path))
+            cases[label] = (path, lambda mod=mod, args=args, state=state, path=path: mod.save_checkpoints(
+                [path], args, state, ["r"], 0), lambda mod=mod, template=template, path=path: mod.load_checkpoints(
+                path, template))
+            result[label] = {"file": mod.CHECKPOINT_FILE, "array_bytes": sum(x.nbytes for x in jax.tree.leaves(state)),
+                             "save_s": [], "load_s": []}
+        for kind in ("save", "load"):
+            for _ in range(reps):  # alternating, so that both see the same state of a shared machine's disk
+                for label, (_, save, load) in cases.items():
+                    result[label][f"{kind}_s"].append(timed(save if kind == "save" else load))
+        for label, (path, _, _) in cases.items():
+            result[label] |= {"bytes": os.path.getsize(path), **{f"median_{kind}_s": round(statistics.median(
+                result[label][f"{kind}_s"]), 4) for kind in ("save", "load")}}
+        # The policy file as tools/render.py --export-policy writes it: the actor's and normaliser's tensors.
+        named = {k: np.asarray(x[0]) for k, x in flowrl._named_leaves(states["now"])}
+        policy = os.path.join(folder, "policy.safetensors")
+        safetensors.numpy.save_file({k: named[k] for k in policy_names(named)}, policy,
+                                    metadata={"header": json.dumps({"format": "g1-policy-3", "script": "flowrl.py"})})
+        result["policy_bytes"] = os.path.getsize(policy)
     print(json.dumps(result), flush=True)
 
 
@@ -143,6 +126,7 @@ if __name__ == "__main__":
     p.add_argument("mode", choices=("sizes", "time"))
     p.add_argument("config", nargs="?", default="toy", help="time: 'toy' or a buffer size for the G1 defaults")
     p.add_argument("--reps", type=int, default=5)
-    p.add_argument("--before", metavar="REV", help="also time flowrl.py's pickle checkpoints at this git revision")
+    p.add_argument("--before", metavar="REV", help="also time flowrl.py's checkpoints at this git revision (one with "
+                   "save_checkpoints(paths, args, state, run_names, global_step), e.g. 92382ac's .npz)")
     ns = p.parse_args()
     sizes() if ns.mode == "sizes" else time_saves(ns.config, ns.reps, ns.before)

@@ -6,18 +6,18 @@
 # FastTD3-like sampling: 1,024 envs, 16 updates of batch 16,384 in bf16 per batched step, so each transition is
 # sampled 256 times (the study's count) at 1/64 updates per new transition.
 #
-#   bash benchmarks/large_batch.sh OUTDIR SECONDS
+#   bash benchmarks/large_batch.sh OUTDIR SECONDS [SCRIPTS]     # SCRIPTS: default "flowrl sac snqf"
 #
 # Every process stops cleanly at --time-limit (SECONDS - 60, counted from its start) with its last evaluation and
 # checkpoint, or at 2,048,000 env steps. Logs and CSVs land in OUTDIR (benchmarks/concurrent_runs.sh).
 set -u
-out=$1; seconds=$2
+out=$1; seconds=$2; scripts=${3:-flowrl sac snqf}
 limit=$((seconds - 60))
 C="--seed 1 --num-seeds 2 --impl jax --network plain --hidden 512 --recent-fraction 0.2 --no-obs-norm"
 C="$C --num-envs 1024 --updates-per-step 16 --batch-size 16384 --compute-dtype bfloat16 --learning-starts 16384"
 C="$C --total-timesteps 2048000 --eval-every 256000 --checkpoint-every 256000 --no-save-buffer --time-limit $limit"
 FLOW="--cfm-reduction mean --cfm-target squashed --no-eval-deterministic"
-bash "$(dirname "$0")/concurrent_runs.sh" "$seconds" "$out" \
-  "flowrl.py $C $FLOW --exp-name lb_flowrl" \
-  "sac.py $C --init-alpha 0.01 --target-entropy -18.5 --exp-name lb_sac" \
-  "snqf.py $C $FLOW --exp-name lb_snqf"
+declare -A extra=([flowrl]="$FLOW" [snqf]="$FLOW" [sac]="--init-alpha 0.01 --target-entropy -18.5")
+specs=()
+for s in $scripts; do specs+=("$s.py $C ${extra[$s]} --exp-name lb_$s"); done
+bash "$(dirname "$0")/concurrent_runs.sh" "$seconds" "$out" "${specs[@]}"

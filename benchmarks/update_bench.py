@@ -20,7 +20,6 @@ time and span (a span well above the busy time: the device waits on launches), a
 
 import argparse
 import contextlib
-import functools
 import glob
 import importlib
 import json
@@ -28,7 +27,6 @@ import math
 import os
 import sys
 import time
-from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -107,27 +105,14 @@ def trace_summary(planes, updates: int) -> dict | None:
             "top_kernels_ms_per_update": [[name[:100], ms(ns)] for name, ns in top], "lines": sorted(used)}
 
 
-class GuardState(NamedTuple):  # the fields of a RunnerState that nonfinite_guard reads and writes
-    learner: Any
-    step: jax.Array
-    error_step: jax.Array
-    error: dict
-
-
-def bench(name: str, batch_size: int, scan: int, repeats: int, rows: int = 65536, precision: str = "default",
-          guard: bool = False, time_it: bool = True, profile_dir: str | None = None, **overrides) -> dict:
-    """Time `scan` updates per call; `precision` is jax.default_matmul_precision for every matmul of the update
-    ("default": XLA's choice for float32 on the device; "bfloat16": bf16 operands, float32 parameters and
-    optimiser state). With `guard`, the updates are guarded as in the script's training chunk: every update's
-    losses go through nonfinite_guard, every updates_per_step of them through the warm-up's select over the
-    learner, and the `scan` updates of a call through one params_guard at its end (a chunk's, once per call).
-    FLOPs per update: `matmul_flops` of the update alone, averaged over one cycle of the delayed policy update.
-    With `time_it` False only that count is returned (nothing is compiled). With `profile_dir`, `repeats` more
-    calls run under jax.profiler's trace there, summarised by trace_summary ("profile")."""
+def make_update(name: str, batch_size: int, rows: int = 65536, **overrides):
+    """The script `name`'s args, a fresh learner (targets equal to their networks, Adam's state fresh) and
+    one_update(learner, key, i, do_policy) -> (learner, qf_loss, losses): the script's own `update` on a minibatch
+    gathered from a random on-device table of `rows` transitions; losses are its metrics and policy metrics."""
     mod = importlib.import_module(name)
     args = mod.Args(batch_size=batch_size, **overrides)
     tx = optax.flatten(optax.adam(args.learning_rate))
-    k_params, k_data, k_run = jax.random.split(jax.random.PRNGKey(0), 3)
+    k_params, k_data, _ = jax.random.split(jax.random.PRNGKey(0), 3)  # the third: bench's k_run
     params = mod.init_params(k_params, args, OBS, ACT)
     learner = mod.Learner(params, {n: params[n] for n in mod.TARGET_NETWORKS}, {n: tx.init(p) for n, p in params.items()})
     ks = jax.random.split(k_data, 4)
@@ -140,6 +125,59 @@ def bench(name: str, batch_size: int, scan: int, repeats: int, rows: int = 65536
         batch = jax.tree.map(lambda x: x[idx], table)
         learner, m, pm = mod.update(args, tx, learner, batch, k_update, do_policy)
         return learner, m["losses/qf_loss"], {**m, **pm}
+    return args, learner, one_update
+
+
+def timed_program(args, one_update, scan: int, guard: bool):
+    """The jitted program bench times: (learner, key, warmup_until) -> (learner, the `scan` updates' qf_loss).
+    Without `guard`, a lax.scan of the updates. With it, the updates as the script's chunk runs them: updates_per_step
+    at a time, each batch of them followed by the warm-up's select over the learner (counted: a step counter >=
+    warmup_until, traced as in the script), and at the end the chunk's non-finite guard: the isfinite checks of the
+    stacked losses (where counted) and of every network's parameters, and one select of the learner at the call's
+    start where any fails. warmup_until is unused without `guard`."""
+    pf, per_step = args.policy_frequency, args.updates_per_step
+    if guard and scan % per_step:
+        raise ValueError(f"--scan ({scan}) must be a multiple of updates_per_step ({per_step}) with --guard 1: "
+                         "the warm-up's select runs once per batched step's updates")
+
+    def body(learner, key, i):
+        learner, loss, losses = one_update(learner, key, i, i % pf == 0)
+        return learner, (loss, losses)
+
+    @jax.jit
+    def run(learner, key, warmup_until):
+        if not guard:
+            return jax.lax.scan(lambda l, i: one_update(l, key, i, i % pf == 0)[:2], learner, jnp.arange(scan))
+
+        def iteration(carry, indices):  # one batched env step's updates, then the warm-up's select (`chunk`)
+            learner, step = carry
+            new, (loss, losses) = jax.lax.scan(lambda l, i: body(l, key, i), learner, indices)
+            counted = step >= warmup_until
+            new = jax.tree.map(lambda n, o: jnp.where(counted, n, o), new, learner)
+            return (new, step + 1), (loss, losses, counted)
+
+        (new, _), (loss, losses, counted) = jax.lax.scan(iteration, (learner, jnp.zeros((), jnp.int32)),
+                                                         jnp.arange(scan).reshape(-1, per_step))
+        counted = jnp.broadcast_to(counted[:, None], loss.shape)  # per update, as the chunk's guard
+        nonfinite = [jnp.any(~jnp.isfinite(v) & counted) for v in losses.values()]
+        nonfinite += [~jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(p)]))
+                      for p in new.params.values()]
+        undo = jnp.any(jnp.stack(nonfinite))
+        return jax.tree.map(lambda o, n: jnp.where(undo, o, n), learner, new), loss.reshape(-1)
+    return run
+
+
+def bench(name: str, batch_size: int, scan: int, repeats: int, rows: int = 65536, precision: str = "default",
+          guard: bool = False, time_it: bool = True, profile_dir: str | None = None, **overrides) -> dict:
+    """Time `scan` updates per call; `precision` is jax.default_matmul_precision for every matmul of the update
+    ("default": XLA's choice for float32 on the device; "bfloat16": bf16 operands, float32 parameters and
+    optimiser state). With `guard`, the updates run with the warm-up's selects and the non-finite guard of the
+    script's training chunk, the `scan` updates of a call as one chunk (timed_program). FLOPs per update:
+    `matmul_flops` of the update alone, averaged over one cycle of the delayed policy update. With `time_it` False
+    only that count is returned (nothing is compiled). With `profile_dir`, `repeats` more calls run under
+    jax.profiler's trace there, summarised by trace_summary ("profile")."""
+    args, learner, one_update = make_update(name, batch_size, rows, **overrides)
+    k_run, warmup_until = jax.random.split(jax.random.PRNGKey(0), 3)[2], jnp.int32(0)  # all counted: no warm-up
 
     def flops_of_one(do_policy: bool) -> int:  # a Python bool: the cond's index is a literal, one branch counted
         return matmul_flops(jax.make_jaxpr(lambda l, k: one_update(l, k, 0, do_policy)[:2])(learner, k_run))
@@ -150,47 +188,17 @@ def bench(name: str, batch_size: int, scan: int, repeats: int, rows: int = 65536
               "matmul_flop_per_update": round(flops)}
     if not time_it:
         return config
-
-    if guard and scan % args.updates_per_step:
-        raise ValueError(f"--scan ({scan}) must be a multiple of updates_per_step ({args.updates_per_step}) with "
-                         "--guard 1: the warm-up's select runs once per batched step's updates")
-    names = mod.guard_names(functools.partial(mod.update, args, tx), lambda _: learner,
-                            jax.tree.map(lambda x: x[:1], table), k_run, jnp.bool_(True))
-
-    def guarded_update(state, key, i, do_policy):
-        new, loss, metrics = one_update(state.learner, key, i, do_policy)
-        state, accepted, _ = mod.nonfinite_guard(args, state._replace(learner=new), metrics)
-        return state, (loss, accepted)
-
-    @jax.jit
-    def run(learner, key):
-        if not guard:
-            return jax.lax.scan(lambda l, i: one_update(l, key, i, i % args.policy_frequency == 0)[:2], learner,
-                                jnp.arange(scan))
-        state = GuardState(learner, jnp.zeros((), jnp.int32), **{k: v for k, v in mod.guard_init(names).items()
-                                                                 if k in ("error_step", "error")})
-
-        def iteration(state, indices):  # one batched env step's updates, then the warm-up's select (`chunk`)
-            before = state.learner
-            state, (loss, accepted) = jax.lax.scan(
-                lambda s, i: guarded_update(s, key, i, i % args.policy_frequency == 0), state, indices)
-            after_warmup = jnp.all(accepted)  # traced, as the step test is in the script
-            return state._replace(learner=jax.tree.map(lambda new, old: jnp.where(after_warmup, new, old),
-                                                       state.learner, before)), (loss, accepted)
-
-        state, (loss, accepted) = jax.lax.scan(iteration, state,
-                                               jnp.arange(scan).reshape(-1, args.updates_per_step))
-        return mod.params_guard(args, learner, state, accepted)[0].learner, loss.reshape(-1)
+    run = timed_program(args, one_update, scan, guard)
 
     with contextlib.nullcontext() if precision == "default" else jax.default_matmul_precision(precision):
         t0 = time.time()
-        compiled = run.lower(learner, k_run).compile()
+        compiled = run.lower(learner, k_run, warmup_until).compile()
         compile_s = time.time() - t0
-        learner, loss = compiled(learner, k_run)
+        learner, loss = compiled(learner, k_run, warmup_until)
         loss.block_until_ready()
         t0 = time.time()
         for r in range(repeats):
-            learner, loss = compiled(learner, jax.random.fold_in(k_run, r + 1))
+            learner, loss = compiled(learner, jax.random.fold_in(k_run, r + 1), warmup_until)
         loss.block_until_ready()
         seconds = (time.time() - t0) / (repeats * scan)
         profile = {}
@@ -200,7 +208,7 @@ def bench(name: str, batch_size: int, scan: int, repeats: int, rows: int = 65536
             before = traces()
             jax.profiler.start_trace(profile_dir)
             for r in range(repeats):
-                learner, loss = compiled(learner, jax.random.fold_in(k_run, repeats + r + 1))
+                learner, loss = compiled(learner, jax.random.fold_in(k_run, repeats + r + 1), warmup_until)
             loss.block_until_ready()
             jax.profiler.stop_trace()
             (trace,) = traces() - before

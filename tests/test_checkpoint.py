@@ -9,7 +9,6 @@ checkpoints, or while writing them, resumes from the last whole set with no dupl
 import csv
 import importlib
 import json
-import os
 import pickle
 import re
 import shutil
@@ -44,7 +43,8 @@ FILE = "checkpoint.safetensors"
 
 
 def section(text: str) -> str:
-    return text[text.index("# --- Checkpoints:"):text.index("# --- Devices")]
+    """The checkpoint code: from its section's comment line to the device helpers that follow it."""
+    return text[text.index("# --- Checkpoints:"):text.index("\ndef num_devices(")]
 
 
 def test_checkpoint_code_is_identical_in_the_four_scripts():
@@ -170,7 +170,8 @@ CASES = {
                           r"expects no such tensor$"),
     "a NaN": (lambda m, path, good, tmp: rewrite(m, path, path, nan),
               r"checkpoint.safetensors: {head} holds a non-finite value \(NaN or inf\), which a run never saves$"),
-    "another format": (lambda m, path, good, tmp: rewrite(m, path, path, lambda h, t: h.update(format="g1-checkpoint-9")),
+    "another format": (lambda m, path, good, tmp: rewrite(m, path, path,
+                                                         lambda h, t: h.update(format="g1-checkpoint-9")),
                        r"is a checkpoint of '{script}' in format 'g1-checkpoint-9', not of '{script}' in "
                        r"'g1-checkpoint-3'$"),
     "run names that leave runs/": (lambda m, path, good, tmp: rewrite(

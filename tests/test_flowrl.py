@@ -268,7 +268,7 @@ def test_resume_rejects_another_scripts_args():
     import sac
     with pytest.raises(ValueError, match="--init-alpha .*now 'absent'"):  # a SAC field FlowRL lacks
         flowrl.check_resume_args(flowrl.Args(), flowrl.dataclasses.asdict(sac.Args()))
-    with pytest.raises(ValueError, match="--expectile .*absent from the checkpoint"):
+    with pytest.raises(ValueError, match=r"--expectile \(checkpoint 'absent', now 0.9\)"):  # one SAC lacks
         flowrl.check_resume_args(flowrl.Args(), flowrl.dataclasses.asdict(sac.Args(exp_name="flowrl")))
     older = {k: v for k, v in flowrl.dataclasses.asdict(flowrl.Args()).items() if k != "num_devices"}
     flowrl.check_resume_args(flowrl.Args(num_devices=0), older)  # a resumable field may be absent

@@ -1,8 +1,9 @@
 """Tests for ppo.py: GAE against a direct sum and hand-computed truncation/termination cases, the
 Gaussian log-density and the losses against numpy transcriptions, argument checks, learning on the
-toy bandit (two vmapped seeds through `train`), the Python loop on the toy env (CleanRL metrics,
-checkpoints, an exact resume, the non-finite stop), and a smoke run of the real script on the G1 env
-(fresh compile + resume from the persistent compilation cache)."""
+toy bandit (two vmapped seeds through `train`), --target-kl's early stop, the Python loop on the toy env (CleanRL
+metrics, checkpoints, an exact resume), the non-finite guard (the chunk undone, the quantities named, the run
+stopped), a rollout and its update replayed in numpy from what the env saw, and a smoke run of the real script on the
+G1 env (a resume reusing the compiled programs)."""
 
 import csv
 import math
@@ -27,6 +28,8 @@ from event_files import assert_events_match_csv, event_files  # noqa: E402
 from subprocess_env import cpu_env  # noqa: E402
 from g1_inprocess import cli_args, g1_envs_and_fns  # noqa: E402
 from toy_env import ToyBandit  # noqa: E402
+
+CKPT = "checkpoint.safetensors"
 
 
 def f64(x):
@@ -236,6 +239,13 @@ def test_validate_args_names_the_field(kwargs, flag):
 
 def test_validate_args_accepts_defaults_and_names_both_sizes():
     ppo.validate_args(ppo.Args())
+    with pytest.raises(ValueError, match=r"^--network must be one of \('simba', 'plain'\), got 'mlp'$"):
+        ppo.validate_args(ppo.Args(network="mlp"))
+    with pytest.raises(ValueError, match=r"^--num-steps must be a positive integer, got 0$"):
+        ppo.validate_args(ppo.Args(num_steps=0))
+    with pytest.raises(ValueError, match=r"--norm-adv needs minibatches of >= 2 transitions; --num-minibatches 4 "
+                                         r"leaves 1$"):
+        ppo.validate_args(ppo.Args(num_envs=4, num_steps=1, num_minibatches=4))
     ppo.validate_args(ppo.Args(num_envs=4, num_steps=1, num_minibatches=4, norm_adv=False))
     with pytest.raises(ValueError, match=r"--num-envs \* --num-steps \(3 \* 5 = 15\)"):
         ppo.validate_args(ppo.Args(num_envs=3, num_steps=5, num_minibatches=4))
@@ -270,10 +280,12 @@ def _mse(params, obs_norm, n=2000):
 def test_toy_bandit_learns_the_optimal_action_with_vmapped_train(toy):
     """jax.vmap(train) over two seeds, 100 iterations of 512 steps: mu(s) -> 0.5 s[:2]."""
     t0 = time.time()
-    state, metrics = jax.jit(jax.vmap(toy["fns"].train))(jax.random.split(jax.random.PRNGKey(0), 2))
+    state, metrics, nonfinite = jax.jit(jax.vmap(toy["fns"].train))(jax.random.split(jax.random.PRNGKey(0), 2))
     jax.block_until_ready(metrics)
     assert time.time() - t0 < 120  # compile included; about 30 s on an idle 2-core CPU
-    assert metrics["charts/episodic_return"].shape == (2, toy["fns"].num_chunks)
+    assert toy["fns"].num_chunks == 100 and toy["fns"].warmup_steps == 0
+    assert metrics["charts/episodic_return"].shape == (2, 100) and metrics["eval/episodic_return"].shape == (2,)
+    assert nonfinite["losses/policy_loss"].shape == (2, 100) and not any(np.any(v) for v in nonfinite.values())
     init_state = jax.vmap(toy["fns"].init)(jax.random.split(jax.random.PRNGKey(0), 2))
     for i in range(2):
         seed = lambda tree: jax.tree.map(lambda x: x[i], tree)  # noqa: E731
@@ -282,7 +294,6 @@ def test_toy_bandit_learns_the_optimal_action_with_vmapped_train(toy):
         mse = _mse(seed(state.learner.params), seed(state.obs_norm))
         assert mse < 0.02, f"seed {i}: mean-action MSE {mse:.4f}"
         assert float(metrics["eval/episodic_return"][i]) > 9.8  # 10 steps, reward <= 1; mu = 0 gives 9.17
-        assert int(state.error_step[i]) == -1
     assert float(metrics["losses/approx_kl"][0, -1]) < 0.1 and float(metrics["charts/action_std"][0, -1]) < 0.5
 
 
@@ -293,7 +304,8 @@ def test_target_kl_stops_the_epochs_as_cleanrl(toy):
     small = dict(TOY, num_seeds=1, total_timesteps=64 * 8)
 
     def one_chunk(fns):
-        state, metrics = jax.jit(fns.chunk)(fns.init(jax.random.PRNGKey(3)))
+        state, (metrics, nonfinite) = jax.jit(fns.chunk)(fns.init(jax.random.PRNGKey(3)))
+        assert not any(bool(v) for v in nonfinite.values())
         return jax.device_get(state.learner), jax.device_get(metrics)
 
     def close(a, b):
@@ -336,12 +348,13 @@ def test_toy_run_logs_checkpoints_and_resumes_exactly(toy, tmp_path, monkeypatch
     for key in ["charts/episodic_return", "charts/episodic_length", "charts/SPS", "losses/value_loss",
                 "losses/policy_loss", "losses/entropy", "losses/approx_kl", "losses/clipfrac",
                 "losses/explained_variance", "eval/episodic_return", "eval/episodic_length", "eval/success_rate",
-                "reward_terms/distance", "charts/rejected_updates"]:
+                "reward_terms/distance", "charts/nonfinite_env_steps", "charts/update_epochs"]:
         assert key in rows[0], key
     assert rows[0]["charts/SPS"] == "" and float(rows[-1]["charts/SPS"]) > 0
     assert [int(r["global_step"]) for r in rows if r["eval/episodic_return"]] == [40 * it, 50 * it]
     assert all(math.isfinite(float(rows[-1][k])) for k in ("losses/value_loss", "losses/policy_loss"))
-    ckpt = tmp_path / "runs" / split[0] / "checkpoint.npz"
+    assert all(float(r["charts/update_epochs"]) == 4.0 and float(r["charts/nonfinite_env_steps"]) == 0 for r in rows)
+    ckpt = tmp_path / "runs" / split[0] / CKPT
     assert ppo.read_checkpoint(str(ckpt))["global_step"] == 50 * it
 
     resumed = ppo.Args(**{**TOY, "exp_name": "split", "total_timesteps": 60 * it, "resume": str(ckpt)})
@@ -350,7 +363,7 @@ def test_toy_run_logs_checkpoints_and_resumes_exactly(toy, tmp_path, monkeypatch
     assert [int(r["global_step"]) for r in rows] == [i * it for i in range(1, 61)]
     template = jax.eval_shape(jax.vmap(fns.init), jax.vmap(jax.random.PRNGKey)(jnp.arange(1, 3)))
     straight_dir = [n for n in names if n.startswith("straight__")][0]
-    a = ppo.load_checkpoints(str(tmp_path / "runs" / straight_dir / "checkpoint.npz"), template)[0]
+    a = ppo.load_checkpoints(str(tmp_path / "runs" / straight_dir / CKPT), template)[0]
     b = ppo.load_checkpoints(str(ckpt), template)[0]
     _equal(a, b)
     for name in split:
@@ -363,75 +376,114 @@ def test_toy_run_logs_checkpoints_and_resumes_exactly(toy, tmp_path, monkeypatch
         ppo.run(ppo.Args(**{**TOY, "clip_coef": 0.3, "resume": str(ckpt)}), env, fns=fns)
 
 
+UPDATE_METRICS = {"losses/policy_loss", "losses/value_loss", "losses/entropy", "losses/approx_kl", "losses/clipfrac",
+                  "losses/loss", "losses/grad_norm"}
+
+
 def test_nonfinite_update_is_undone_and_stops_the_run(toy, tmp_path, monkeypatch, capsys):
-    """Seed 0 gets a NaN observation statistic, so its losses are NaN: that seed's chunk is undone (its parameters
-    and Adam state are those it started with) and the first update is recorded with its step; seed 1 trains on. ppo.run, resumed from a (finite)
-    state whose seed-0 losses are NaN, stops after the chunk with exit code 1, names the quantities and the step,
-    and writes no checkpoint."""
+    """Seed 0 gets a NaN observation statistic, so its actions, values and losses are NaN: that seed's chunk is undone
+    (its parameters and Adam state are those it started with) and the chunk names the quantities; seed 1 trains on
+    and names nothing. ppo.run, resumed from a (finite) state whose seed-0 losses are NaN, stops after the chunk with
+    exit code 1, names the quantities, the chunk's step and the seed, and writes no checkpoint."""
     monkeypatch.chdir(tmp_path)
     env, fns, args, it = toy["env"], toy["fns"], toy["args"], 64 * 8
     init, chunk, _ = ppo.batched(fns)
     clean = init(jax.vmap(jax.random.PRNGKey)(jnp.arange(1, 3)))
     state = clean._replace(obs_norm=clean.obs_norm._replace(mean=clean.obs_norm.mean.at[0, 1].set(jnp.nan)))
-    new, metrics = chunk(state)
-    assert [int(s) for s in new.error_step] == [it, -1]
-    assert bool(new.error["losses/policy_loss"][0]) and bool(new.error["losses/value_loss"][0])
-    assert not any(bool(v[1]) for v in new.error.values())
-    assert [float(x) for x in metrics["charts/rejected_updates"]] == [4 * 4, 0]
+    new, (metrics, nonfinite) = chunk(state)
+    assert set(nonfinite) == UPDATE_METRICS | {"params/actor", "params/log_std", "params/critic"}
+    named = {k for k, v in nonfinite.items() if v[0]}
+    assert {"losses/policy_loss", "losses/value_loss", "losses/loss"} <= named, named
+    assert not any(bool(v[1]) for v in nonfinite.values())
+    # every action of seed 0 is NaN, which the env flags (and ends the episode on); seed 1's are finite
+    assert [float(x) for x in metrics["charts/nonfinite_env_steps"]] == [it, 0]
+    assert np.isnan(metrics["losses/policy_loss"][0]) and np.isfinite(metrics["losses/policy_loss"][1])
     seed = lambda tree, i: jax.tree.map(lambda x: x[i], tree)  # noqa: E731
     _equal(seed(new.learner, 0), seed(state.learner, 0))
     assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(new.learner.params))
     assert not np.array_equal(*(np.asarray(s.learner.params["log_std"][1]) for s in (new, state)))  # seed 1 trained
+    assert [int(s) for s in new.step] == [8, 8]  # the envs kept stepping
 
     # A checkpoint holding a NaN is refused at load; this one is finite, but seed 0's log_std of -100 makes
     # exp(-log_std) overflow, so its log-probabilities and policy loss are NaN.
     log_std = clean.learner.params["log_std"].at[0].set(-100.0)
     finite = clean._replace(learner=clean.learner._replace(params={**clean.learner.params, "log_std": log_std}))
     names = ["poisoned__1__0", "poisoned__2__0"]
-    for i, name in enumerate(names):
-        os.makedirs(tmp_path / "runs" / name)
-        ppo.save_checkpoint(str(tmp_path / "runs" / name / "checkpoint.npz"), args, finite, i, names, 0)
-    resumed = ppo.Args(**{**TOY, "resume": str(tmp_path / "runs" / names[0] / "checkpoint.npz")})
-    assert ppo.run(resumed, env, fns=fns) == 1
+    paths = [tmp_path / "runs" / name / CKPT for name in names]
+    for path in paths:
+        path.parent.mkdir(parents=True)
+    ppo.save_checkpoints([str(p) for p in paths], args, finite, names, 0)
+    saved = [p.read_bytes() for p in paths]
+    assert ppo.run(ppo.Args(**{**TOY, "resume": str(paths[0])}), env, fns=fns) == 1
     err = capsys.readouterr().err
-    assert "non-finite" in err and "losses/policy_loss" in err and f"global step {it:,} (seed 1)" in err
-    assert "(seed 2)" not in err and f"Last good checkpoint: {tmp_path}/runs/poisoned__1__0/checkpoint.npz" in err
-    assert len(_read_csv(tmp_path / "runs" / names[0] / "metrics.csv")) == 1
-    assert ppo.read_checkpoint(str(tmp_path / "runs" / names[1] / "checkpoint.npz"))["global_step"] == 0  # kept
+    assert "non-finite" in err and "losses/policy_loss" in err and f"chunk ending at global step {it:,} (seed 1)" in err
+    assert "(seed 2)" not in err and err.strip().endswith(f"Last good checkpoint: {paths[0]}")
+    assert len(_read_csv(paths[0].parent / "metrics.csv")) == 1
+    assert [p.read_bytes() for p in paths] == saved  # both seeds' checkpoints kept as they were
 
 
-def test_rollout_records_truncations_and_terminations():
-    """One rollout on a bandit that truncates after 3 steps and terminates when a[0] > 0.5: the flags follow the env's
-    rules, the stored action is the unclipped sample with its Gaussian log-probability, and the stored reward is the
-    env's reward of the clipped action (norm_reward off)."""
-    env = ToyBandit(episode_length=3, terminate_above=0.5)
-    args = ppo.Args(**{**TOY, "num_seeds": 1, "num_envs": 16, "num_steps": 6, "num_minibatches": 2,
-                       "norm_reward": False})
+class Recording(ToyBandit):
+    """ToyBandit whose state keeps, per env, what each of its first `steps` steps saw: the observation acted on, the
+    action as given (before the env clips it), and the step's reward, flags and final_obs."""
+
+    def __init__(self, steps, **kwargs):
+        super().__init__(**kwargs)
+        self.steps = steps
+
+    def reset(self, key):
+        state = super().reset(key)
+        shapes = dict(obs=(3,), action=(2,), final_obs=(3,), reward=(), terminated=(), truncated=())
+        log = {k: jnp.zeros((self.steps, *shape)) for k, shape in shapes.items()}
+        return state._replace(data=(state.data, log, jnp.zeros((), jnp.int32)))
+
+    def step(self, state, action):
+        data, log, n = state.data
+        new = super().step(state._replace(data=data), action)
+        seen = dict(obs=state.obs, action=action, final_obs=new.final_obs, reward=new.reward,
+                    terminated=new.terminated, truncated=new.truncated)
+        return new._replace(data=(new.data, {k: log[k].at[n].set(v) for k, v in seen.items()}, n + 1))
+
+
+def test_rollout_and_its_update_replayed_in_numpy():
+    """One chunk of one iteration (16 envs x 6 steps, one epoch of one minibatch, --no-norm-reward --no-norm-adv) on a
+    bandit that truncates after 3 steps and terminates when a[0] > 0.5, replayed from what the env saw: the flags
+    follow the env's rules and the env got the unclipped samples; RSNorm was updated with every step's observations
+    (the chunk's final statistics are the replay's); and the one update, at the parameters that collected the
+    rollout, logs the replay's numbers: GAE over V(s_t) and V(final_obs_t) of the observations normalised by the
+    statistics of their step, L_pi = -mean(A) and approx_kl = clipfrac = 0 (rho = 1: the stored log-probabilities are
+    the policy's), L_V = 0.5 mean(A^2), the explained variance 1 - Var(A) / Var(R)."""
+    T, N = 6, 16
+    env = Recording(T, episode_length=3, terminate_above=0.5)
+    args = ppo.Args(num_envs=N, num_steps=T, num_minibatches=1, update_epochs=1, norm_reward=False, norm_adv=False,
+                    hidden=32, gamma=0.9, gae_lambda=0.8, total_timesteps=N * T)
     fns = ppo.make_train(args, env)
-    state, (new, traj, _) = jax.jit(lambda k: (fns.init(k), fns.rollout(fns.init(k))))(jax.random.PRNGKey(3))
-    action, term, done = f64(traj.action), f64(traj.terminated), f64(traj.done)
+    state = jax.jit(fns.init)(jax.random.PRNGKey(3))
+    new, (metrics, nonfinite) = jax.jit(fns.chunk)(state)
+    log = {k: np.swapaxes(np.asarray(v), 0, 1) for k, v in new.env_state.data[1].items()}  # (T, N, ...)
+    action, term, trunc = f64(log["action"]), f64(log["terminated"]), f64(log["truncated"])
     np.testing.assert_array_equal(term, (action[..., 0] > 0.5).astype(np.float64))
-    since = np.zeros(16)
-    for t in range(6):  # truncated exactly at an episode's third step unless it terminated there
+    since = np.zeros(N)
+    for t in range(T):  # truncated exactly at an episode's third step unless it terminated there
         since += 1
-        np.testing.assert_array_equal(done[t] - term[t], ((since == 3) & (term[t] == 0)).astype(np.float64))
-        since[done[t] > 0] = 0
-    assert term.sum() > 5 and (done - term).sum() > 3 and np.abs(action).max() > 1
-    params = state.learner.params
-    mean = simba.apply(params["actor"], traj.obs)
-    np.testing.assert_allclose(f64(traj.log_prob), f64(ppo.gaussian_log_prob(mean, params["log_std"], traj.action)),
-                               rtol=1e-5, atol=1e-5)
-    np.testing.assert_allclose(f64(traj.value), f64(ppo.value_fn(params["critic"], traj.obs)), rtol=1e-5, atol=1e-6)
-    # Replaying the stored actions through the env gives the stored rewards, and the observations normalised by
-    # an RSNorm updated before every step give the stored ones.
-    env_state, norm = state.env_state, simba.rsnorm_init(3)
-    for t in range(6):
-        norm = simba.rsnorm_update(norm, env_state.obs)
-        np.testing.assert_allclose(f64(traj.obs[t]), f64(simba.rsnorm_apply(norm, env_state.obs)), rtol=1e-5,
-                                   atol=1e-5)
-        env_state = jax.vmap(env.step)(env_state, traj.action[t])
-        np.testing.assert_allclose(f64(traj.reward[t]), f64(env_state.reward), rtol=1e-6, atol=1e-6)
-    assert int(new.step) == 6
+        np.testing.assert_array_equal(trunc[t], ((since == 3) & (term[t] == 0)).astype(np.float64))
+        since[(term[t] + trunc[t]) > 0] = 0
+    assert term.sum() > 5 and trunc.sum() > 3 and np.abs(action).max() > 1
+    critic, norm, values, next_values = state.learner.params["critic"], simba.rsnorm_init(3), [], []
+    for t in range(T):
+        norm = simba.rsnorm_update(norm, log["obs"][t])
+        values.append(ppo.value_fn(critic, simba.rsnorm_apply(norm, log["obs"][t])))
+        next_values.append(ppo.value_fn(critic, simba.rsnorm_apply(norm, log["final_obs"][t])))
+    for got, want in zip(new.obs_norm, norm):
+        np.testing.assert_allclose(f64(got), f64(want), rtol=1e-5, atol=1e-6)
+    adv, ret = gae_direct(log["reward"], np.stack(values), np.stack(next_values), term, np.maximum(term, trunc),
+                          0.9, 0.8)
+    m = {k: float(v) for k, v in metrics.items()}
+    assert abs(m["losses/approx_kl"]) < 1e-6 and m["losses/clipfrac"] == 0.0 and m["charts/update_epochs"] == 1.0
+    np.testing.assert_allclose(m["losses/policy_loss"], -adv.mean(), rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(m["losses/value_loss"], 0.5 * np.mean(adv ** 2), rtol=1e-4)
+    np.testing.assert_allclose(m["losses/explained_variance"], 1 - adv.var() / ret.var(), rtol=1e-4)
+    np.testing.assert_allclose(m["charts/episodes"], (term + trunc).sum())
+    assert abs(adv.mean()) > 0.05 and not any(bool(v) for v in nonfinite.values()) and int(new.step) == T
 
 
 # ---------------------------------------------------------------- the real script on the G1 env
@@ -461,10 +513,10 @@ def test_g1_smoke_run_checkpoint_and_resume(tmp_path, monkeypatch, capsys):
     assert all(math.isfinite(float(last[k])) for k in ("losses/value_loss", "losses/policy_loss", "losses/entropy",
                                                        "losses/approx_kl", "losses/clipfrac", "charts/SPS"))
     assert float(last["charts/update_epochs"]) == 1.0
-    assert ppo.read_checkpoint(str(run_dir / "checkpoint.npz"))["global_step"] == 16
+    assert ppo.read_checkpoint(str(run_dir / CKPT))["global_step"] == 16
 
-    resumed = cli_args(ppo, SMOKE + ["--total-timesteps", "24", "--resume", str(run_dir / "checkpoint.npz")])
+    resumed = cli_args(ppo, SMOKE + ["--total-timesteps", "24", "--resume", str(run_dir / CKPT)])
     assert ppo.run(resumed, env, eval_env, fns=fns) == 0
     assert "resumed" in (out := capsys.readouterr().out) and "at global step 16" in out
     assert [int(r["global_step"]) for r in _read_csv(run_dir / "metrics.csv")] == [8, 16, 24]
-    assert ppo.read_checkpoint(str(run_dir / "checkpoint.npz"))["global_step"] == 24
+    assert ppo.read_checkpoint(str(run_dir / CKPT))["global_step"] == 24

@@ -214,7 +214,7 @@ def test_exact_resume(name, tmp_path, monkeypatch, capsys):
     for bit. EXACT ONLY WITH THE SAVED BUFFER: with --no-save-buffer the resumed run refills an empty buffer
     with learning_starts random-action steps (which count as env steps), so it continues on other data."""
     mod, args, env, fns, fast = compiled(name)
-    monkeypatch.setattr(mod, "batched", lambda fns, mesh=None: fast)  # run() on the compile the probes used
+    monkeypatch.setattr(mod, "batched", lambda fns, devices=1: fast)  # run() on the compile the probes used
     monkeypatch.chdir(tmp_path)
     chunk = args.steps_per_chunk * args.num_envs
     base = dataclasses.replace(args, num_seeds=N_PROBES, eval_every=chunk, checkpoint_every=chunk)

@@ -123,13 +123,24 @@ def test_new_flags_are_validated(mod):
             mod.validate_args(mod.Args(**overrides))
 
 
+def readme_cpu_demo(script: str) -> list:
+    """The README's 2-core CPU run for `script` (flowrl.py's line, which names snqf.py and sac.py as taking the same
+    flags, or ppo.py's own), as argv after the script name."""
+    text = (ROOT / "README.md").read_text()
+    block = text[text.index("on a 2-core CPU"):].split("```")[1].splitlines()[1:]
+    own = [line for line in block if line.startswith(f"python {script}.py ")]
+    shared = [line for line in block if line.startswith("python flowrl.py ") and f"{script}.py" in line.split("#")[-1]]
+    assert len(own + shared) == 1, (script, block)
+    return shlex.split((own + shared)[0].split("#")[0])[2:]
+
+
 @pytest.mark.parametrize("script", ["flowrl", "snqf", "sac", "ppo"])
 def test_cpu_demo_parses_and_validates(script):
-    """The configuration each script prints on a CPU is one that its own command line accepts."""
+    """The README's 2-core CPU run is one that each script's own command line accepts, and a small one."""
     mod = __import__(script)
-    args = tyro.cli(mod.Args, args=shlex.split(mod.CPU_DEMO))
+    args = tyro.cli(mod.Args, args=readme_cpu_demo(script))
     mod.validate_args(args)
-    assert args.num_envs <= 64 and args.total_timesteps <= 50_000
+    assert args.num_envs == 16 and args.hidden == 64 and args.total_timesteps <= 30_000
 
 
 def test_sac_log_std_clip_is_jaxrl_m_policy():

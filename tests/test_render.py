@@ -1,8 +1,9 @@
 """Tests for tools/render.py: the GL backend choice, a 3-step zero-action rollout drawn at 64x48 (one compiled
 step function shared by every test), the GIF writer, the command line's glue, load_policy on a tiny flowrl.py
 checkpoint written by flowrl.save_checkpoints, each script's deterministic action, load_policy's errors, and
-policy files (--export-policy): small, the same actions as their checkpoint, checked shapes; no pickle is ever
-read (a crafted one that would create a marker file is refused, and the marker never appears)."""
+policy files (--export-policy): small, the same actions as their checkpoint, checked shapes; a ppo.py checkpoint and
+its policy file likewise; no pickle is ever read (a crafted one that would create a marker file is refused, and the
+marker never appears)."""
 
 import ctypes.util
 import json
@@ -316,6 +317,44 @@ def test_export_policy(env, tiny_checkpoint, tiny_policy):
     got, want = np.asarray(act(from_file, obs)), np.asarray(act(from_ckpt, obs))
     assert got.shape == (4, env.action_size) and np.abs(want).max() > 1e-3
     np.testing.assert_allclose(got, want, rtol=0, atol=0)
+
+
+@pytest.fixture(scope="module")
+def ppo_checkpoint(env, tmp_path_factory):
+    """A ppo.py checkpoint written by ppo.save_checkpoints at step 16 from a RunnerState of a tiny config: zeros but
+    for real parameters and a non-trivial normaliser (nothing compiled)."""
+    args = ppo.Args(num_envs=2, num_steps=2, num_minibatches=1, **TINY)
+    state = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), render.train_state_template(ppo, args, env))
+    params = ppo.init_params(jax.random.PRNGKey(6), args, env.observation_size, env.action_size)
+    obs_norm = simba.RSNormState(mean=jnp.full(env.observation_size, -0.2), var=jnp.full(env.observation_size, 0.25),
+                                 count=jnp.float32(50.0))
+    state = state._replace(learner=state.learner._replace(params=params), obs_norm=obs_norm)
+    path = tmp_path_factory.mktemp("ppo_run") / "checkpoint.safetensors"
+    ppo.save_checkpoints([str(path)], args, jax.tree.map(lambda x: np.asarray(x)[None], state), ["ppo__1__0"], 16)
+    return path, params, obs_norm
+
+
+def test_ppo_checkpoint_and_its_policy_file(env, ppo_checkpoint, tmp_path):
+    """A ppo.py checkpoint renders the Gaussian mean mu(s) of its actor on the normalised observation (unclipped: the
+    env clips it), as ppo.py evaluates; its policy file holds the actor and the normaliser only (not log_std, the
+    critic or the optimiser) and acts exactly as the checkpoint."""
+    path, params, obs_norm = ppo_checkpoint
+    args, policy = render.load_policy(path, env)
+    assert isinstance(args, ppo.Args) and args.hidden == 16 and args.num_steps == 2 and args.resume is None
+    obs = 3.0 * jax.random.normal(jax.random.PRNGKey(7), (4, env.observation_size))
+    want = np.asarray(simba.apply(params["actor"], simba.rsnorm_apply(obs_norm, obs, clip=args.obs_clip)))
+    got = np.asarray(policy(obs))
+    assert got.shape == (4, env.action_size) and np.abs(want).max() > 1e-4
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-7)
+    out = tmp_path / "ppo_policy.safetensors"
+    header = render.export_policy(path, out, env)
+    assert (header["script"], header["global_step"], header["run_name"]) == ("ppo.py", 16, "ppo__1__0")
+    _, tensors = read(out)
+    assert {k for k in tensors if not k.startswith(render.ACTOR)} == {".obs_norm.mean", ".obs_norm.var",
+                                                                       ".obs_norm.count"}
+    np.testing.assert_array_equal(tensors[HEAD], np.asarray(params["actor"]["head"]["w"]))
+    _, from_file = render.load_policy(out, env)
+    np.testing.assert_array_equal(np.asarray(from_file(obs)), got)
 
 
 def test_export_policy_errors(tmp_path, env, tiny_checkpoint, tiny_policy):

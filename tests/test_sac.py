@@ -1,6 +1,7 @@
 """Tests for sac.py: tanh-Gaussian log-density, losses vs numpy, one update's wiring, argument checks,
-the replay/parameter non-finite guards, learning on the toy bandit (with CSV, checkpoints, resume and
-two vmapped seeds), and a smoke run of the real script on the G1 env (fresh compile + resume)."""
+the replay buffer's and the chunk's non-finite guards, RSNorm replayed over a chunk, learning on the toy bandit
+(with CSV, TensorBoard, checkpoints, resume and two vmapped seeds), and a smoke run of the real script on the G1
+env (fresh compile + resume)."""
 
 import csv
 import functools
@@ -15,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
+import safetensors
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -22,6 +24,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 
 import sac  # noqa: E402
 import simba  # noqa: E402
+from event_files import assert_events_match_csv, event_files  # noqa: E402
 from subprocess_env import cpu_env  # noqa: E402
 from g1_inprocess import cli_args, g1_envs_and_fns  # noqa: E402
 from toy_env import ToyBandit  # noqa: E402
@@ -30,6 +33,7 @@ OBS, ACT, B = 5, 3, 7  # the small shapes every loss test shares
 BOUNDS = (-5.0, 2.0)
 BOUNDS_ARGS = sac.Args(log_std_min=BOUNDS[0], log_std_max=BOUNDS[1])  # what the actor loss reads of args
 SMALL = dict(hidden=16, expansion=2, critic_blocks=1, actor_blocks=1)
+CKPT = sac.CHECKPOINT_FILE  # checkpoint.safetensors
 
 
 def f64(x):
@@ -400,9 +404,9 @@ def toy(tmp_path_factory):
         code = sac.run(args, env, fns=fns)
         names = sorted(os.listdir("runs"))
         rows_before = _read_csv(workdir / "runs" / names[0] / "metrics.csv")
-        payload = sac.read_checkpoint(str(workdir / "runs" / names[0] / "checkpoint.npz"))
+        payload = sac.read_checkpoint(str(workdir / "runs" / names[0] / CKPT))
         resumed = sac.Args(**{**TOY, "total_timesteps": 8000 + 2 * 50 * 8,
-                              "resume": str(workdir / "runs" / names[0] / "checkpoint.npz")})
+                              "resume": str(workdir / "runs" / names[0] / CKPT)})
         code_resume = sac.run(resumed, env, fns=fns)
     finally:
         os.chdir(cwd)
@@ -423,7 +427,7 @@ def _stacked_state(toy, path):
 
 def test_toy_bandit_learns_the_optimal_action(toy):
     assert toy["code"] == 0
-    state = _stacked_state(toy, toy["dir"] / toy["names"][0] / "checkpoint.npz")
+    state = _stacked_state(toy, toy["dir"] / toy["names"][0] / CKPT)
     obs = jax.random.uniform(jax.random.PRNGKey(5), (2000, 3), minval=-1, maxval=1)
     target = ToyBandit.optimal_action(obs)
     for i in range(2):
@@ -439,11 +443,11 @@ def test_toy_run_logs_cleanrl_metrics(toy):
     assert [int(r["global_step"]) for r in rows] == list(range(400, 8001, 400))  # warm-up inside the first chunk
     for key in ["global_step", "charts/episodic_return", "charts/episodic_length", "charts/SPS", "losses/qf_loss",
                 "losses/qf_values", "losses/actor_loss", "losses/alpha_loss", "losses/alpha", "losses/entropy",
-                "reward_terms/distance", "charts/rejected_updates", "eval/episodic_return", "eval/success_rate"]:
+                "reward_terms/distance", "charts/nonfinite_transitions", "eval/episodic_return", "eval/success_rate"]:
         assert key in rows[0], key
     last = rows[-1]
     assert float(last["eval/episodic_return"]) > 9.5  # 10 steps, reward <= 1
-    assert float(last["losses/alpha"]) < 1.0 and float(last["charts/rejected_updates"]) == 0
+    assert float(last["losses/alpha"]) < 1.0 and float(last["charts/nonfinite_transitions"]) == 0
     assert [i for i, r in enumerate(rows) if r["eval/episodic_return"] != ""] == [9, 19]  # at 4000 and 8000
     assert rows[0]["charts/SPS"] == "" and float(rows[-1]["charts/SPS"]) > 0  # SPS excludes the compile chunk
     # Two vmapped seeds, two run directories, different data.
@@ -454,40 +458,94 @@ def test_toy_run_logs_cleanrl_metrics(toy):
 
 def test_toy_checkpoint_and_resume(toy):
     payload = toy["payload"]
-    assert payload["global_step"] == 8000 and ".buffer.reward" in [a[0] for a in payload["arrays"]]
+    assert payload["global_step"] == 8000 and payload["script"] == "sac.py"
+    with safetensors.safe_open(str(toy["dir"] / toy["names"][0] / CKPT), "np") as f:  # --save-buffer: the buffer
+        assert ".buffer.reward" in f.keys() and f.get_slice(".buffer.reward").get_shape() == [TOY["buffer_size"] + 1]
     assert payload["args"]["target_update_rate"] == 0.005 and toy["code_resume"] == 0
     rows = _read_csv(toy["dir"] / toy["names"][0] / "metrics.csv")
     assert len(rows) == len(toy["rows_before"]) + 2
     steps = [int(r["global_step"]) for r in rows]
     assert steps == sorted(steps) and steps[-1] == payload["global_step"] + 800
-    assert sac.read_checkpoint(str(toy["dir"] / toy["names"][1] / "checkpoint.npz"))["global_step"] == steps[-1]
+    assert sac.read_checkpoint(str(toy["dir"] / toy["names"][1] / CKPT))["global_step"] == steps[-1]
+    for name in toy["names"]:  # each process's event file (the run's, the resume's) read back as exactly the CSV
+        assert len(event_files(toy["dir"] / name)) == 2
+        assert_events_match_csv(toy["dir"] / name, ["losses/alpha", "losses/entropy", "eval/episodic_return"])
     # Resuming with a changed algorithmic argument is refused, naming it.
-    bad = sac.Args(**{**TOY, "gamma": 0.9, "resume": str(toy["dir"] / toy["names"][0] / "checkpoint.npz")})
+    bad = sac.Args(**{**TOY, "gamma": 0.9, "resume": str(toy["dir"] / toy["names"][0] / CKPT)})
     with pytest.raises(ValueError, match="--gamma"):
         sac.run(bad, toy["env"], fns=toy["fns"])
 
 
-def test_nonfinite_update_is_undone_and_recorded(toy):
-    _, chunk, _ = sac.batched(toy["fns"])
-    state = _stacked_state(toy, toy["dir"] / toy["names"][0] / "checkpoint.npz")  # after the warm-up
+def _seed(tree, i):
+    return jax.tree.map(lambda x: x[i], tree)
+
+
+def test_chunk_updates_rsnorm_with_its_observations_and_acts_on_the_updated_statistics(toy):
+    """Issue 41's gap: a fresh normaliser and observations with a large offset and scale (100 + 50 s) in the envs at
+    a trained state's chunk start. After the chunk, RSNorm's statistics are simba.rsnorm_update folded over the raw
+    observations the chunk wrote to the buffer, batch by batch (a frozen normaliser would keep the fresh one); the
+    first step's actions are the policy's on its observations normalised with the statistics that step's batch
+    updated, not with those at the chunk's start (all clipped to +10 here: another action)."""
+    _, chunk, _ = sac.batched(toy["fns"], 1)
+    state = _stacked_state(toy, toy["dir"] / toy["names"][0] / CKPT)
+    fresh = jax.tree.map(lambda x: jnp.stack([x, x]), simba.rsnorm_init(3))
+    state = state._replace(obs_norm=fresh, env_state=state.env_state._replace(obs=100 + 50 * state.env_state.obs))
+    new, _ = chunk(state)
+    n, steps, args = TOY["num_envs"], TOY["steps_per_chunk"], toy["args"]
+    for i in range(2):
+        rows = (int(state.buffer.ptr[i]) + np.arange(steps * n)) % TOY["buffer_size"]
+        obs = np.asarray(new.buffer.obs[i])[rows].reshape(steps, n, 3)
+        np.testing.assert_array_equal(obs[0], np.asarray(state.env_state.obs[i]))
+        norm = first = simba.rsnorm_update(_seed(fresh, i), obs[0])
+        for batch in obs[1:]:
+            norm = simba.rsnorm_update(norm, batch)
+        _close(_seed(new.obs_norm, i), norm, rtol=1e-5, atol=1e-5)
+        assert float(new.obs_norm.count[i]) == pytest.approx(1e-4 + steps * n)
+        assert 50 < float(first.mean[0]) < 150 and float(first.var[0]) > 10  # the first batch's offset and scale
+        # the first step's actions, replayed from the chunk's key (iteration: split; collect: split, noise)
+        k_noise = jax.random.split(jax.random.split(state.key[i])[1])[1]
+        noise = jax.random.normal(k_noise, (n, 2))
+
+        def act(stats):
+            x = simba.rsnorm_apply(stats, jnp.asarray(obs[0]), clip=args.obs_clip)
+            return np.asarray(sac.sample_action(_seed(state.learner.params["actor"], i), x, noise, BOUNDS)[0])
+        np.testing.assert_allclose(np.asarray(new.buffer.action[i])[rows[:n]], act(first), rtol=1e-5, atol=1e-6)
+        assert np.max(np.abs(act(_seed(fresh, i)) - act(first))) > 0.05
+
+
+def test_nonfinite_update_undoes_the_chunk_of_that_seed_only(toy):
+    """NaN target critics in seed 0 (after the warm-up): its TD losses are NaN, so its chunk is undone (the learner,
+    Adam's state included, back to the chunk's start) and the chunk names the losses and the networks they reached;
+    seed 1, in the same vmapped chunk, names nothing and learns. Both seeds' envs and buffers went on."""
+    _, chunk, _ = sac.batched(toy["fns"], 1)
+    state = _stacked_state(toy, toy["dir"] / toy["names"][0] / CKPT)
     nan_targets = jax.tree.map(lambda x: x.at[0].set(jnp.nan), state.learner.target_params)  # seed 0 only
     state = state._replace(learner=state.learner._replace(target_params=nan_targets))
-    new, metrics = chunk(state)
-    error_step = np.asarray(new.error_step)
-    assert error_step[0] == (state.step[0] + 1) * 8 and error_step[1] == -1
-    assert bool(new.error["losses/qf_loss"][0]) and not bool(new.error["losses/qf_loss"][1])
-    assert metrics["charts/rejected_updates"][0] == 50 * 2 and metrics["charts/rejected_updates"][1] == 0
-    _equal(jax.tree.map(lambda x: x[0], new.learner.params), jax.tree.map(lambda x: x[0], state.learner.params))
+    new, (metrics, nonfinite) = chunk(state)
+    named = [{k for k, v in nonfinite.items() if v[i]} for i in range(2)]
+    assert {"losses/qf_loss", "losses/qf_values", "losses/actor_loss", "params/critic", "params/actor"} <= named[0]
+    assert named[1] == set()
+    assert set(nonfinite) == {k for k in metrics if k.startswith("losses/")} | {"params/actor", "params/critic",
+                                                                                "params/alpha"}
+    assert np.isnan(metrics["losses/qf_loss"][0]) and np.isfinite(metrics["losses/qf_loss"][1])
+    _equal(_seed(new.learner, 0), _seed(state.learner, 0))
+    actor = [x.learner.params["actor"]["head"]["w"][1] for x in (new, state)]
+    assert not np.array_equal(*actor)
+    counts = [int(x.learner.opt_state["critic"][0].count[1]) for x in (new, state)]  # Adam's step count, seed 1
+    assert counts[0] == counts[1] + TOY["steps_per_chunk"] * TOY["updates_per_step"]
+    np.testing.assert_array_equal(new.step, state.step + TOY["steps_per_chunk"])
+    np.testing.assert_array_equal(new.buffer.size, state.buffer.size)  # full: 4096 rows
+    assert not np.array_equal(new.buffer.ptr, state.buffer.ptr)
 
 
 def test_nonfinite_stops_the_loop_and_keeps_the_checkpoint(toy, capsys):
-    payload = sac.read_checkpoint(str(toy["dir"] / toy["names"][0] / "checkpoint.npz"))
-    state = _stacked_state(toy, toy["dir"] / toy["names"][0] / "checkpoint.npz")
+    payload = sac.read_checkpoint(str(toy["dir"] / toy["names"][0] / CKPT))
+    state = _stacked_state(toy, toy["dir"] / toy["names"][0] / CKPT)
     # The largest finite reward: a checkpoint holding a NaN is refused, but the TD errors of this one overflow.
     reward = jnp.full_like(state.buffer.reward, np.finfo(np.float32).max)
     state = state._replace(buffer=state.buffer._replace(reward=reward))
     root = toy["dir"].parent / "poisoned"
-    paths = [root / "runs" / name / "checkpoint.npz" for name in payload["run_names"]]  # both seeds, poisoned
+    paths = [root / "runs" / name / CKPT for name in payload["run_names"]]  # both seeds, poisoned
     for path in paths:
         path.parent.mkdir(parents=True)
     sac.save_checkpoints([str(p) for p in paths], toy["args"], state, payload["run_names"], payload["global_step"])
@@ -502,8 +560,14 @@ def test_nonfinite_stops_the_loop_and_keeps_the_checkpoint(toy, capsys):
         os.chdir(cwd)
     err = capsys.readouterr().err
     assert rc == 1 and "non-finite" in err and "losses/qf_loss" in err
-    assert f"global step {payload['global_step'] + TOY['num_envs']:,}" in err  # the chunk's first update
+    chunk_end = payload["global_step"] + TOY["steps_per_chunk"] * TOY["num_envs"]
+    lines = [line for line in err.strip().splitlines() if line.startswith("error: non-finite")]
+    assert len(lines) == 2 and "(seed 1)" in lines[0] and "(seed 2)" in lines[1]  # both seeds were poisoned
+    assert all(f"in the chunk ending at global step {chunk_end:,}" in line for line in lines)
+    assert all(line.endswith(f"Last good checkpoint: {ckpt}") for line in lines)
     assert ckpt.read_bytes() == before  # the last good checkpoint is kept
+    rows = _read_csv(paths[0].parent / "metrics.csv")  # the undone chunk's row is logged, its losses blank (NaN)
+    assert [int(r["global_step"]) for r in rows] == [chunk_end] and rows[0]["losses/qf_loss"] == ""
 
 
 def test_toy_buffer_bootstraps_through_truncation():
@@ -515,8 +579,8 @@ def test_toy_buffer_bootstraps_through_truncation():
     args = sac.Args(**{**TOY, "num_seeds": 1, "learning_starts": 64, "total_timesteps": 64, "steps_per_chunk": 8,
                        "hidden": 8, "critic_blocks": 1, "actor_blocks": 1, "updates_per_step": 1, "batch_size": 16})
     fns = sac.make_train(args, env)
-    assert fns.warmup_steps == 8 and fns.warmup_chunks == 1
-    start, state = jax.jit(lambda k: (fns.init(k).env_state, fns.warmup(fns.init(k))))(jax.random.PRNGKey(0))
+    assert fns.warmup_steps == 8 and fns.num_chunks == 1  # the one chunk is the warm-up
+    start, state = jax.jit(lambda k: (fns.init(k).env_state, fns.chunk(fns.init(k))[0]))(jax.random.PRNGKey(0))
     # The updates of the first 7 batched steps are undone; the 8th step's (the buffer then holds learning_starts
     # transitions) is kept: one Adam step of every network.
     counts = {name: [int(x) for x in jax.tree.leaves(s) if jnp.issubdtype(x.dtype, jnp.integer)]
@@ -577,9 +641,9 @@ def test_g1_smoke_run_checkpoint_and_resume(tmp_path, monkeypatch, capsys):
         for r in rows:
             assert all(math.isfinite(float(v)) for v in r.values() if v != ""), r
         assert rows[-1]["eval/episodic_return"] != ""
-        assert sac.read_checkpoint(str(d / "checkpoint.npz"))["global_step"] == 48
+        assert sac.read_checkpoint(str(d / CKPT))["global_step"] == 48
 
-    resumed = cli_args(sac, SMOKE + ["--total-timesteps", "80", "--resume", str(run_dirs[0] / "checkpoint.npz")])
+    resumed = cli_args(sac, SMOKE + ["--total-timesteps", "80", "--resume", str(run_dirs[0] / CKPT)])
     assert sac.run(resumed, env, eval_env, fns=fns) == 0
     assert "resumed" in (out := capsys.readouterr().out) and "at global step 48" in out
     assert sorted((tmp_path / "runs").iterdir()) == run_dirs  # same run dirs, appended
@@ -587,4 +651,4 @@ def test_g1_smoke_run_checkpoint_and_resume(tmp_path, monkeypatch, capsys):
         rows = _read_csv(d / "metrics.csv")
         assert [int(r["global_step"]) for r in rows] == [16, 32, 48, 64, 80]
         assert rows[-1]["eval/episodic_return"] != "" and math.isfinite(float(rows[-1]["losses/qf_loss"]))
-        assert sac.read_checkpoint(str(d / "checkpoint.npz"))["global_step"] == 80
+        assert sac.read_checkpoint(str(d / CKPT))["global_step"] == 80

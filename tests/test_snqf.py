@@ -20,17 +20,19 @@ sys.path.insert(0, str(ROOT / "tests"))
 
 import snqf  # noqa: E402
 import simba  # noqa: E402
+from fast_jit import fast_jit  # noqa: E402
 from layout import FENCE  # noqa: E402
 from subprocess_env import cpu_env  # noqa: E402
 from toy_env import ToyBandit  # noqa: E402
 
 # `diff flowrl.py snqf.py` may change at most this many lines ('<' plus '>'). The algorithmic change
-# touches, on the FlowRL side: the algorithm box and the method's description in the header (~30 lines),
-# 5 Args fields (10), the Q_beta*/V_beta* networks (4), the Q_beta*/V/expectile/gap-weight losses (~30),
-# their 6 lines in `update` and, below the fence, their checks in validate_args (5); on the SNQF side the same
-# places, shorter (~45). That was 123 lines when this was written, 122 after the re-layout of issue 21; the
-# bound leaves room for small wording edits, while any drift of the shared ~900 lines (buffer, chunk, the
-# infrastructure below the fence) fails it, as does the section check below.
+# touches, on the FlowRL side: the algorithm box and the method's description in the header (~22 lines),
+# 5 Args fields (5), the Q_beta*/V_beta* networks (4), the Q_beta*/V/expectile/gap-weight losses (~28),
+# their 6 lines in `update` and, below the fence, their checks in validate_args (2); on the SNQF side the same
+# places, shorter (~40). That was 123 lines when this was written, 122 after the re-layout of issue 21, 116 after
+# the one-line Args help and shorter headers of issue 41; the bound leaves room for small wording edits, while
+# any drift of the shared ~650 lines (buffer, chunk, the infrastructure below the fence) fails it, as does the
+# section check below.
 MAX_CHANGED_LINES = 140
 
 
@@ -46,18 +48,24 @@ def test_diff_against_flowrl_is_only_the_algorithm():
     lines = changed_lines(ROOT / "flowrl.py", ROOT / "snqf.py")
     print(f"diff flowrl.py snqf.py: {len(lines)} changed lines")
     assert len(lines) <= MAX_CHANGED_LINES, "\n".join(lines)
-    # Everything from the replay buffer to the end, bar the update's Q_beta*/V block, the actor_loss call's
-    # arguments and the method's own argument checks, is byte-identical.
+    # The imports, the shared Args fields, the flow and critic functions, and everything from the replay buffer to
+    # the end, bar the update's Q_beta*/V block, the actor_loss call's arguments and the method's own argument
+    # checks, are byte-identical.
     flowrl, ours = (ROOT / "flowrl.py").read_text(), (ROOT / "snqf.py").read_text()
-    sections = [("# Replay buffer", "def update("), ('        learner = adam_step(tx, learner, "actor"', FENCE),
+    sections = [("\nimport csv", "    lam: float"), ("    learning_rate: float", "\ndef init_params("),
+                ("\ndef q_values(", "\ndef weight_stats("), ("\ndef weight_stats(", "\n\n\n# --- "),
+                ("# --- Replay buffer", '    metrics = {"losses/qf_loss"'),
+                ('        learner = adam_step(tx, learner, "actor"', FENCE),
                 (FENCE, "\ndef validate_args("), ("\ndef _flag(", "\nif __name__")]
     for start, end in sections:
         section = lambda text: text[text.index(start):text.index(end, text.index(start))]
         assert section(flowrl) == section(ours), start
     assert flowrl[flowrl.index("\nif __name__"):] == ours[ours.index("\nif __name__"):]
-    # validate_args: the same checks up to the method's own hyperparameters.
-    common = lambda text: text[text.index("\ndef validate_args("):text.index("own hyperparameters")].rsplit("#", 1)[0]
+    # validate_args: the same checks up to and including --lam's; after it, only the method's own.
+    common = lambda text: text[text.index("\ndef validate_args("):text.index('"--lam must be')]
     assert common(flowrl) == common(ours)
+    own = ours[ours.index('"--lam must be'):ours.index("\ndef _flag(")].split("\n", 1)[1]
+    assert own.count("_need(") == 1 and own.strip().startswith("_need(0 < args.alpha < math.inf"), own
 
 
 def test_weights_are_a_softmax_with_mean_one():
@@ -129,6 +137,37 @@ def test_validate_defaults_and_cli():
     assert out.returncode == 0 and "--alpha-relative" in out.stdout and "--expectile" not in out.stdout
 
 
+def test_chunk_updates_rsnorm_over_the_observations_it_collects():
+    """Issue 41's gap: a chunk that kept state.obs_norm as it was would pass the learning tests (the toy's observations
+    are of unit scale). After two chunks (the warm-up's, then one that updates), the RSNorm state is the merge of the
+    prior (count 1e-4, mean 0, var 1) with every observation collected, which the buffer holds in order, in float64
+    numpy; and is that of simba.rsnorm_update applied batched step by batched step."""
+    args = snqf.Args(num_envs=4, updates_per_step=2, batch_size=16, steps_per_chunk=4, buffer_size=512,
+                     learning_starts=16, hidden=16, expansion=1)
+    fns = snqf.make_train(args, ToyBandit())
+    state = fast_jit(fns.init)(jax.random.PRNGKey(3))
+    chunk = fast_jit(fns.chunk)
+    for _ in range(2):
+        state, (metrics, nonfinite) = chunk(state)
+        assert not any(bool(v) for v in nonfinite.values())
+    assert np.isfinite(metrics["losses/qf_loss"])  # the second chunk updated
+    n = 2 * args.steps_per_chunk * args.num_envs
+    assert int(state.buffer.size) == n
+    obs = np.asarray(state.buffer.obs[:n], np.float64)
+    eps, mean, var = 1e-4, obs.mean(0), obs.var(0)
+    want_mean = n * mean / (n + eps)
+    want_var = (eps + n * var + np.square(mean) * eps * n / (n + eps)) / (n + eps)
+    np.testing.assert_allclose(float(state.obs_norm.count), n + eps, rtol=1e-6)
+    np.testing.assert_allclose(state.obs_norm.mean, want_mean, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(state.obs_norm.var, want_var, rtol=1e-5)
+    assert np.all(np.abs(want_var - 1.0) > 0.2)  # U(-1, 1) observations: var 1/3, far from the prior's 1
+    norm = simba.rsnorm_init(obs.shape[1])
+    for k in range(0, n, args.num_envs):
+        norm = simba.rsnorm_update(norm, state.buffer.obs[k:k + args.num_envs])
+    for a, b in zip(norm, state.obs_norm, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
+
+
 TOY = dict(num_envs=16, updates_per_step=4, batch_size=128, steps_per_chunk=25, buffer_size=20_000,
            learning_starts=256, total_timesteps=4000, hidden=64, num_eval_envs=8, eval_every=2000,
            checkpoint_every=2000, gamma=0.5, learning_rate=1e-3)
@@ -154,7 +193,7 @@ def test_snqf_learns_toy_bandit(tmp_path, monkeypatch):
     for r in rows[1:]:
         assert 0.3 < float(r["weights/ess"]) < 0.95 and float(r["weights/max"]) > 1.2, r
     template = jax.eval_shape(jax.vmap(fns.init), jax.random.PRNGKey(0)[None])
-    state = snqf.load_checkpoints(str(run_dir / "checkpoint.npz"), template)[0]
+    state = snqf.load_checkpoints(str(run_dir / "checkpoint.safetensors"), template)[0]
     actor = jax.tree.map(lambda x: x[0], state.learner.params["actor"])
     obs_norm = jax.tree.map(lambda x: x[0], state.obs_norm)
     obs = jax.random.uniform(jax.random.PRNGKey(42), (2000, 3), minval=-1.0, maxval=1.0)

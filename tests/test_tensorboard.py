@@ -2,7 +2,8 @@
 tensorboardX (no hand-written writer is left), TensorBoard's own reader reads them back as exactly metrics.csv's
 values, and a resumed run's event file makes that reader drop the points a stopped process logged past the
 checkpoint, as the CSV drops their rows; --track without wandb installed is refused in one line before anything is
-compiled. The toy runs of tests/test_flowrl.py and tests/test_ppo.py check their event files against metrics.csv too."""
+compiled. The toy runs of tests/test_flowrl.py, test_sac.py and test_ppo.py check their event files against metrics.csv
+too."""
 
 import csv
 import dataclasses

@@ -7,6 +7,7 @@ from types import SimpleNamespace
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import pytest
 
 import simba
@@ -65,15 +66,42 @@ def test_flowrl_update_count_is_linear_in_the_batch():
     assert counts[0] > 100_000 and counts[1] == 2 * counts[0]
 
 
+def _leaves_close(a, b, **kw):
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), **kw)
+
+
 def test_guarded_timing_runs_the_chunk_guard_and_checks_the_scan():
-    """--guard 1 times the updates through the script's guard as its chunk runs it (per-update loss checks, the
-    warm-up's select once per updates_per_step updates, params_guard once per call): it compiles, runs and keeps
-    finite losses on a tiny SAC; a scan that is not a multiple of updates_per_step is refused first."""
-    tiny = dict(rows=64, hidden=8, expansion=1, critic_blocks=1, actor_blocks=1, updates_per_step=2)
-    result = update_bench.bench("sac", 8, scan=4, repeats=1, guard=True, **tiny)
+    """--guard 1 times the updates as the script's chunk runs them (timed_program: updates_per_step at a time, the
+    warm-up's select after each such batch, the chunk's non-finite guard at the end). On a tiny SAC the guarded
+    program ends where the unguarded one does (finite updates after the warm-up: nothing undone) and, with the
+    warm-up lasting past the call, at its start (every batch undone by the warm-up's select). With a NaN learning
+    rate, whose Adam steps make the parameters NaN, the guard puts the whole learner back to the call's start, where
+    the unguarded program ends non-finite. bench times it; a scan that is not a multiple of updates_per_step is
+    refused before anything is compiled."""
+    tiny = dict(hidden=8, expansion=1, critic_blocks=1, actor_blocks=1, updates_per_step=2)
+    key = jax.random.PRNGKey(3)
+    args, learner, one_update = update_bench.make_update("sac", 8, rows=64, **tiny)
+    guarded, plain = (update_bench.timed_program(args, one_update, 4, guard) for guard in (True, False))
+    (out, loss), (ref, ref_loss) = guarded(learner, key, 0), plain(learner, key, 0)
+    assert loss.shape == (4,) and np.all(np.isfinite(loss))
+    np.testing.assert_allclose(loss, ref_loss, rtol=1e-5)
+    _leaves_close(out, ref, rtol=1e-5, atol=1e-6)
+    assert int(out.opt_state["critic"][0].count) == 4 and int(out.opt_state["actor"][0].count) == 4  # frequency 1
+    warm, _ = guarded(learner, key, 10)  # warmup_until past the call's 2 batched steps
+    _leaves_close(warm, learner, rtol=0, atol=0)
+
+    args, learner, one_update = update_bench.make_update("sac", 8, rows=64, learning_rate=float("nan"), **tiny)
+    guarded, plain = (update_bench.timed_program(args, one_update, 4, guard) for guard in (True, False))
+    (undone, loss), (poisoned, _) = guarded(learner, key, 0), plain(learner, key, 0)
+    assert np.isfinite(loss[0]) and not np.all(np.isfinite(loss))  # the first update's loss, then NaN parameters
+    assert not all(np.all(np.isfinite(x)) for x in jax.tree.leaves(poisoned.params))
+    _leaves_close(undone, learner, rtol=0, atol=0)
+
+    result = update_bench.bench("sac", 8, scan=4, repeats=1, guard=True, rows=64, **tiny)
     assert result["guard"] and result["finite"] and result["ms_per_update"] > 0
     with pytest.raises(ValueError, match="multiple of updates_per_step"):
-        update_bench.bench("sac", 8, scan=3, repeats=1, guard=True, **tiny)
+        update_bench.bench("sac", 8, scan=3, repeats=1, guard=True, rows=64, **tiny)
 
 
 def _plane(name, lines):
