@@ -699,8 +699,6 @@ def run(args: Args, env, eval_env=None, fns: TrainFns | None = None, started: fl
             hits = sum(e == "/jax/compilation_cache/cache_hits" for e, _ in compiles)
             print(f"start-up: first row after {time.time() - started:.0f} s (" + ", ".join(
                 f"{k} {v:.0f} s" for k, v in startup.items()) + f"; {hits} programs from the compile cache)")
-            jax.monitoring.unregister_event_duration_listener(listeners[0])
-            jax.monitoring.unregister_event_listener(listeners[1])
         for i in np.flatnonzero(np.any(list(nonfinite.values()), 0)):
             print(f"error: non-finite {', '.join(k for k in sorted(nonfinite) if nonfinite[k][i])} in the chunk ending "
                   f"at global step {step:,} (seed {seeds[i]}); the chunk was undone, training stops here without "
@@ -709,6 +707,8 @@ def run(args: Args, env, eval_env=None, fns: TrainFns | None = None, started: fl
         if not code and (step >= next_ckpt or finished):
             save_checkpoints(ckpt_paths, args, state, run_names, step)
             last_good, next_ckpt = ckpt_paths[0], (step // args.checkpoint_every + 1) * args.checkpoint_every
+    jax.monitoring.unregister_event_duration_listener(listeners[0])  # also when no chunk ran (nothing to do)
+    jax.monitoring.unregister_event_listener(listeners[1])
     for close in [w.close for w in writers] + [t.finish for t in trackers]:
         close()
     if not code and step < args.total_timesteps:
