@@ -444,7 +444,7 @@ def vmap_mapped(tree):
     """Per leaf of `tree`: does jax.vmap give it a batch axis? False only for the fields of a vmappable type
     that vmap leaves whole, such as the buffers mujoco.mjx's Warp Data shares among all envs of a batch
     (mujoco.mjx.warp.types.DATA_NON_VMAP); jnp.stack would give those a seed axis that Warp rejects. The
-    training scripts' over_seeds and evaluation use it to run several seeds in one process."""
+    over_seeds below and evaluation use it to run several seeds in one process."""
     tree = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), tree)
     out = jax.eval_shape(jax.vmap(lambda _: jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), tree)),
                          jnp.arange(2))
@@ -461,6 +461,20 @@ def split_shared(tree):
         it = iter(mapped_leaves)
         return jax.tree.unflatten(treedef, [next(it) if k else x for x, k in zip(leaves, mapped)])
     return [x for x, k in zip(leaves, mapped) if k], rebuild
+
+
+def over_seeds(f):
+    """f under jax.vmap over the leading seed axis of every leaf (with one seed: indexed away), for the training
+    scripts. MJX's Warp backend flattens seeds x envs into one batch (benchmarks/warp_seeds_check.py); the buffers it
+    shares among a batch's envs (vmap_mapped: False) go in as one copy (all seeds hold the same), come back copied."""
+    def g(*args):
+        n = jax.tree.leaves(args)[0].shape[0]
+        if n == 1:
+            return jax.tree.map(lambda x: x[None], f(*jax.tree.map(lambda x: x[0], args)))
+        out = jax.vmap(f)(*jax.tree.map(lambda x, mapped: x if mapped else x[0], args, vmap_mapped(args)))
+        return jax.tree.map(lambda x, mapped: x if mapped else jnp.broadcast_to(x, (n, *x.shape)), out,
+                            vmap_mapped(out))
+    return g
 
 
 # ----------------------------------------------------------------------------------------------

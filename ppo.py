@@ -64,7 +64,7 @@ import tyro
 
 import simba
 from g1_window_env import (EVAL_KEYS, EnvConfig, G1WindowEnv, episode_metrics, episode_stats, evaluate_policy,
-                           vmap_mapped)
+                           over_seeds)
 
 
 @dataclasses.dataclass
@@ -589,20 +589,6 @@ def batched(fns: TrainFns, devices: int = 1):
             over_seeds(f), mesh=mesh, in_specs=jax.P("seeds"), out_specs=jax.P("seeds"), check_vma=False)
     donate = () if jax.default_backend() == "cpu" else (0,)  # donation saves a copy of the state on GPU
     return jax.jit(split(fns.init)), jax.jit(split(fns.chunk), donate_argnums=donate), jax.jit(split(fns.evaluate))
-
-
-def over_seeds(f):
-    """jax.vmap over the leading seed axis of every leaf (with one seed: indexed away). MJX's Warp backend flattens
-    seeds x envs into one batch (benchmarks/warp_seeds_check.py); the buffers it shares among a batch's envs, fields
-    jax.vmap never maps (g1_window_env.vmap_mapped), go in as one copy (all seeds hold the same), come back copied."""
-    def g(*args):
-        n = jax.tree.leaves(args)[0].shape[0]
-        if n == 1:
-            return jax.tree.map(lambda x: x[None], f(*jax.tree.map(lambda x: x[0], args)))
-        out = jax.vmap(f)(*jax.tree.map(lambda x, mapped: x if mapped else x[0], args, vmap_mapped(args)))
-        return jax.tree.map(lambda x, mapped: x if mapped else jnp.broadcast_to(x, (n, *x.shape)), out,
-                            vmap_mapped(out))
-    return g
 
 
 def _nanmean(x) -> float:
