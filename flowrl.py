@@ -26,17 +26,15 @@ FlowRL adds a behaviour-optimal critic and weights the CFM term by how much it b
                               g = min_i Q_beta*_i(s, a) - q_pi
 a' is reparameterised through the flow; w is gradient-stopped. Five networks: policy, Q, Q', Q_beta*, V_beta*.
 
-"The reference JAX code" is the JAX FlowRL behind the source study's results (KshitijBhat/humanoid-bench,
-jaxrl_m/examples/mujoco/flowrl.py); "the official code" is the paper's PyTorch FlowRL (bytedance/FlowRL).
-Where this follows the reference code rather than the paper (docs/ALGORITHMS.md has both, with sources):
+Where this follows the reference JAX code (KshitijBhat/humanoid-bench, jaxrl_m/examples/mujoco/flowrl.py) rather
+than the paper or its official PyTorch code (bytedance/FlowRL); all three, with sources: docs/ALGORITHMS.md:
   * w: the paper writes lambda f(g), f = relu; the reference JAX code's clipped, batch-normalised exponential above
     bounds w to [1e-3, 1] whatever the Q scale (the official code reduces w to one scalar; we keep it per sample).
   * Q_beta* starts as a copy of the critic and keeps a target (official code: hard_update(critic_buffer, critic)).
   * g uses the current online Q_beta* twins; q_pi the critic just updated (the official code: before its step).
   * No exploration noise (the official code's epsilon is 0 in all tasks); the policy explores through a^0.
 snqf.py differs in the CFM weights alone: lambda B softmax_batch(min_i Q_i(s, a) / alpha), without Q_beta*, V_beta*.
-What both share against the paper (summed CFM error, pre-tanh flow target, deterministic evaluation, the Polyak
-convention, RSNorm, batched env steps): docs/ALGORITHMS.md; how the script runs: the notes below the fence line.
+What both share against the paper: docs/ALGORITHMS.md 6; how the script runs: the notes below the fence line.
 """
 
 import csv
@@ -50,6 +48,7 @@ import sys
 import time
 from typing import Any, Callable, Literal, NamedTuple, get_args, get_origin
 
+STARTED = time.time()  # before the slow imports (JAX, MuJoCo): --time-limit and the start-up line count from here
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -59,8 +58,8 @@ import tensorboardX
 import tyro
 
 import simba
-from g1_window_env import (EVAL_KEYS, EnvConfig, G1WindowEnv, episode_metrics, episode_stats, evaluate_policy,
-                           over_seeds)
+from g1_window_env import (EVAL_KEYS, EnvConfig, G1WindowEnv, batched, episode_metrics, episode_stats,
+                           evaluate_policy)
 
 
 @dataclasses.dataclass
@@ -115,8 +114,8 @@ class Args:
 
 
 # --- Networks. Twin critics are one stacked parameter tree (simba.init_ensemble) evaluated under vmap. ------------
-
 NETWORKS = {"simba": ("simba", "simba"), "plain": ("plain_critic", "plain_actor")}  # (critic kind, actor kind)
+TARGET_NETWORKS = ("critic", "qbeta")  # the networks with a Polyak target
 
 
 def init_params(key: jax.Array, args: Args, obs_size: int, action_size: int) -> dict:
@@ -133,9 +132,6 @@ def init_params(key: jax.Array, args: Args, obs_size: int, action_size: int) -> 
         "qbeta": critic,  # the official code starts Q_beta* as a copy of the critic
         "vbeta": simba.init(k_vbeta, obs_size, 1, num_blocks=args.value_blocks, kind=critic_kind, **net),
     }
-
-
-TARGET_NETWORKS = ("critic", "qbeta")
 
 
 def q_values(critic_params: dict, obs: jax.Array, action: jax.Array) -> jax.Array:
@@ -185,7 +181,6 @@ def cfm_per_sample(actor_params: dict, obs, a, a0, t, reduction: str = "sum") ->
 
 
 # --- Losses: pure functions of the parameters, a minibatch, the random draws and `args` (static numbers). ------------
-
 class Batch(NamedTuple):
     obs: jax.Array         # (B, obs_size); normalised where the losses see it
     action: jax.Array      # (B, action_size) squashed actions in [-1, 1]
@@ -210,7 +205,6 @@ def weight_stats(weights: jax.Array) -> dict:
 
 
 # --- FlowRL: Q_beta*, V_beta* and the gap weighting (Eqs. 2-4) --------------------------------------
-
 def expectile_loss(residual: jax.Array, tau: float) -> jax.Array:
     """L_tau(d) = |tau - 1(d < 0)| d^2 of the residual d, elementwise."""
     return jnp.abs(tau - (residual < 0).astype(residual.dtype)) * jnp.square(residual)
@@ -246,7 +240,6 @@ def actor_loss(actor_params, critic_params, qbeta_params, batch: Batch, a0_pi, a
 
 
 # --- Replay buffer (on device, circular, per seed). Row `capacity` is a scratch row for rejected writes. -------------
-
 class Buffer(NamedTuple):
     obs: jax.Array         # (capacity + 1, obs_size) raw observations
     action: jax.Array      # (capacity + 1, action_size) squashed actions in [-1, 1]
@@ -295,7 +288,6 @@ def buffer_sample(buffer: Buffer, key: jax.Array, batch_size: int, recent_fracti
 
 
 # --- One gradient update. --------------------------------------------------------------------------------------------
-
 class Learner(NamedTuple):
     params: dict         # name -> parameters
     target_params: dict  # name -> target parameters (TARGET_NETWORKS)
@@ -310,9 +302,8 @@ def adam_step(tx, learner: Learner, name: str, grads) -> Learner:
 
 
 def update(args: Args, tx, learner: Learner, batch: Batch, key: jax.Array, do_policy: jax.Array):
-    """Critic updates every call; actor and Polyak target updates where do_policy. Obs in `batch` are normalised.
-
-    Returns (learner, metrics, policy_metrics); policy_metrics are zeros where do_policy is False."""
+    """Critic steps every call; actor and Polyak steps where do_policy (elsewhere policy_metrics are 0). Obs in
+    `batch` are normalised. Returns (learner, metrics, policy_metrics)."""
     k_next, k_pi, k_cfm, k_t = jax.random.split(key, 4)
     low = functools.partial(simba.cast, dtype=jnp.dtype(args.compute_dtype))  # float32: the identity
     params, targets, shape = low(learner.params), low(learner.target_params), batch.action.shape
@@ -349,7 +340,6 @@ def update(args: Args, tx, learner: Learner, batch: Batch, key: jax.Array, do_po
 
 
 # --- Training: init, collect, learn, chunk (with the non-finite guard), evaluate, train. ----------------------------
-
 class RunnerState(NamedTuple):
     learner: Learner
     obs_norm: simba.RSNormState
@@ -467,11 +457,9 @@ def make_train(args: Args, env, eval_env=None) -> TrainFns:
 
 
 # ====================== infrastructure: a learner may skip everything below this line ======================
-#
-# What only `run` and `__main__` call: argument checks, checkpoints, logging, devices, the Python loop; the same code
-# in the four scripts bar each one's own checks (tests/test_layout.py; the long notes: docs/ALGORITHMS.md 7). `chunk`
-# is one jitted lax.scan; --num-devices splits the seeds over local devices with jax.shard_map. Non-finite guards:
-# in `chunk`, above.
+# What only `run` and `__main__` call (argument checks, checkpoints, logging, devices, the Python loop), the same in
+# the four scripts bar each one's own checks (tests/test_layout.py; the long notes: docs/ALGORITHMS.md 7). `chunk` is
+# one jitted lax.scan; --num-devices splits the seeds over local devices with jax.shard_map. Non-finite guards: above.
 
 RESUMABLE_CHANGES = ("num_devices", "total_timesteps", "eval_every", "checkpoint_every", "time_limit", "save_buffer",
                      "resume", "tensorboard", "track", "wandb_project_name")  # all other fields must stay on resume
@@ -521,15 +509,11 @@ def validate_shared_args(args: Args) -> None:
     _need(0 < args.learning_rate < math.inf, f"--learning-rate must be positive and finite, got {args.learning_rate}")
     _need(0 <= args.gamma <= 1, f"--gamma must lie in [0, 1], got {args.gamma}")
     _need(args.obs_clip > 0, f"--obs-clip must be positive, got {args.obs_clip}")
-    try:  # before anything is built or compiled; run() imports it again to log
-        importlib.import_module("wandb") if args.track else None
-    except ImportError:
-        raise ValueError("--track needs Weights & Biases, which is not installed: pip install wandb (or leave out "
-                         "--track)") from None
+    _need(not args.track or importlib.util.find_spec("wandb"),
+          "--track needs Weights & Biases, which is not installed: pip install wandb (or leave out --track)")
 
 
 # --- Checkpoints: a safetensors file per seed; loading one runs no code and checks it before anything compiles. ---
-
 CHECKPOINT_FORMAT, CHECKPOINT_FILE = "g1-checkpoint-3", "checkpoint.safetensors"  # 2: checkpoint.npz; 1: a pickle
 BUFFER = ".buffer."  # the replay buffer's tensors, which a checkpoint holds all or none of (--save-buffer)
 
@@ -551,8 +535,7 @@ def _finite(name: str, x: np.ndarray) -> bool:
 
 def save_checkpoints(paths: list, args: Args, state, run_names: list, global_step: int) -> None:
     """Seed i of `state` (a leading seed axis on every leaf) to paths[i]: its tensors by key path (the buffer's only
-    with --save-buffer) and a JSON header (format, script, args, seed_index, run_names, global_step). All are written
-    to .tmp files and fsynced, then all renamed: a run killed meanwhile leaves the previous set whole."""
+    with --save-buffer) and a JSON header; all to fsynced .tmp files, then renamed: a kill leaves the last set whole."""
     state = jax.device_get(state)
     for i, path in enumerate(paths):
         header = {"format": CHECKPOINT_FORMAT, "script": os.path.basename(__file__), "args": dataclasses.asdict(args),
@@ -601,9 +584,8 @@ def check_resume_args(args: Args, saved: dict) -> None:
 
 
 def check_checkpoints(path: str, args: Args | None = None) -> list:
-    """[(file, header)] of `path` and of its sibling seeds' checkpoints (<runs>/<run_name>/CHECKPOINT_FILE) in seed
-    order, checked to be one run's at one step, and `args` (unless None) against theirs (check_resume_args).
-    Reads headers only: __main__ calls it before building the env."""
+    """[(file, header)] of `path` and its sibling seeds' checkpoints (<runs>/<run_name>/CHECKPOINT_FILE) in seed order,
+    checked to be one run's at one step, and `args` (unless None) against theirs. Reads headers only (no tensor)."""
     first, root = read_checkpoint(path), os.path.dirname(os.path.dirname(os.path.abspath(path)))
     if args is not None:
         check_resume_args(args, first["args"])
@@ -621,9 +603,8 @@ def check_checkpoints(path: str, args: Args | None = None) -> list:
 
 def load_checkpoints(path: str, template, args: Args | None = None):
     """`path` and its sibling seeds' checkpoints (check_checkpoints) stacked on the template (jax.eval_shape of the
-    vmapped init). Each file's tensor names and shapes must be the template's (the buffer's may be absent: zeros
-    then), checked before any tensor is read; then each tensor's dtype, and that it is finite (_finite). Nothing is
-    written. Returns (state, header of `path`, buffer_restored)."""
+    vmapped init): tensor names and shapes checked before any tensor is read (the buffer's may be absent: zeros), then
+    dtypes and finiteness (_finite). Returns (state, header of `path`, buffer_restored)."""
     found, script = check_checkpoints(path, args), os.path.basename(__file__)
     files = [safetensors.safe_open(file, "np") for file, _ in found]
     has_buffer = all(any(name.startswith(BUFFER) for name in f.keys()) for f in files)
@@ -668,19 +649,6 @@ def num_devices(args: Args) -> int:  # --num-devices resolved: 0 means every loc
     return args.num_devices or jax.local_device_count()
 
 
-@functools.cache
-def batched(fns: TrainFns, devices: int = 1):
-    """init, chunk and evaluate over a leading seed axis (over_seeds), jitted, cached per make_train result; on
-    several local devices, jax.shard_map runs each device's own seeds, with no communication (hence check_vma off)."""
-    mesh = jax.sharding.Mesh(np.array(jax.local_devices()[:devices]), "seeds")
-
-    def split(f):
-        return over_seeds(f) if devices == 1 else jax.shard_map(
-            over_seeds(f), mesh=mesh, in_specs=jax.P("seeds"), out_specs=jax.P("seeds"), check_vma=False)
-    donate = () if jax.default_backend() == "cpu" else (0,)  # donation saves a copy of the state on GPU
-    return jax.jit(split(fns.init)), jax.jit(split(fns.chunk), donate_argnums=donate), jax.jit(split(fns.evaluate))
-
-
 def _nanmean(x) -> float:
     x = np.asarray(x, np.float64)
     return float(np.mean(x[np.isfinite(x)])) if np.isfinite(x).any() else float("nan")
@@ -689,8 +657,8 @@ def _nanmean(x) -> float:
 def run(args: Args, env, eval_env=None, fns: TrainFns | None = None, started: float | None = None,
         startup: dict | None = None) -> int:
     """Train args.num_seeds seeds; returns the exit code (1 after a non-finite chunk). `fns`: a make_train result of
-    the same env and args (bar the loop's fields) to reuse (tests); `started`: when --time-limit's clock started (the
-    process's start); `startup`: the seconds of the start-up's earlier parts, printed with the first row."""
+    the same env and args (bar the loop's fields) to reuse (tests); `started`: when --time-limit's clock started
+    (STARTED); `startup`: the seconds of the start-up's earlier parts, printed with the first row."""
     started, startup, t0 = time.time() if started is None else started, dict(startup or {}), time.time()
     validate_args(args)
     fns = make_train(args, env, eval_env) if fns is None else fns
@@ -706,11 +674,6 @@ def run(args: Args, env, eval_env=None, fns: TrainFns | None = None, started: fl
         state, run_names, start = init(keys), [f"{args.exp_name}__{s}__{int(time.time())}" for s in seeds], 0
     jax.block_until_ready(state)
     startup["init"] = time.time() - t0  # init, its compile included, or the checkpoint's load
-    compiles = []  # (event, seconds) of JAX's compiles from here to the first row, which the start-up line sums up
-    listeners = (lambda event, secs, *_, **__: compiles.append((event, secs)),
-                 lambda event, *_, **__: compiles.append((event, 0.0)))
-    jax.monitoring.register_event_duration_secs_listener(listeners[0])
-    jax.monitoring.register_event_listener(listeners[1])
     root = os.path.dirname(os.path.dirname(os.path.abspath(args.resume))) if args.resume else "runs"
     run_dirs = [os.path.join(root, name) for name in run_names]
     for d in run_dirs:
@@ -723,11 +686,10 @@ def run(args: Args, env, eval_env=None, fns: TrainFns | None = None, started: fl
     csv_paths, ckpt_paths = ([os.path.join(d, name) for d in run_dirs] for name in ("metrics.csv", CHECKPOINT_FILE))
     if dropped := max(truncate_csv(path, start) for path in csv_paths):  # the stopped process's rows past it
         print(f"dropped {dropped} row(s) past global step {start:,} from metrics.csv")
-    # On resume, the new event file's restart marker at start + 1 makes TensorBoard drop the points past the
-    # checkpoint that the stopped process's file holds, as truncate_csv drops their rows.
+    # On resume, the event file's restart marker at start + 1 makes TensorBoard drop the old points past the checkpoint
     writers = [tensorboardX.SummaryWriter(d, purge_step=start + 1 if args.resume else None, flush_secs=5)
                for d in run_dirs if args.tensorboard]
-    wandb = importlib.import_module("wandb") if args.track else None  # validate_args checked that it imports
+    wandb = importlib.import_module("wandb") if args.track else None  # validate_args checked that it is installed
     trackers = [wandb.init(project=args.wandb_project_name, name=name, config=dataclasses.asdict(args), dir=d,
                            reinit="create_new") for name, d in zip(run_names, run_dirs) if args.track]
     next_eval, next_ckpt = ((start // n + 1) * n for n in (args.eval_every, args.checkpoint_every))
@@ -735,6 +697,9 @@ def run(args: Args, env, eval_env=None, fns: TrainFns | None = None, started: fl
     step, timed_steps, timed_seconds, code, last_good = start, 0, 0.0, 0, args.resume
     deadline, finished = started + (args.time_limit or math.inf), start >= args.total_timesteps  # (nothing to do)
     print("compiling the training chunk (a GPU: 1-3 minutes, seconds from a warm cache; a CPU: 3-10 minutes)")
+    compiles = []  # (event, seconds) of JAX's compile steps and compile-cache reads up to the first row
+    listener = lambda event, seconds, **_: compiles.append((event, seconds))  # for the start-up line
+    jax.monitoring.register_event_duration_secs_listener(listener)
     t_first = time.time()
     while not finished:
         t0, before = time.time(), step
@@ -749,30 +714,29 @@ def run(args: Args, env, eval_env=None, fns: TrainFns | None = None, started: fl
                                                      jnp.full(args.num_seeds, step, jnp.uint32))
             evals = jax.device_get(evaluate(state, eval_keys))
             next_eval = (step // args.eval_every + 1) * args.eval_every
-        fields = ["global_step", "wall_time"] + sorted(metrics) + list(EVAL_KEYS)  # metrics.csv's columns
+        columns = ["global_step", "wall_time"] + sorted(metrics) + list(EVAL_KEYS)  # of metrics.csv
         metrics |= {k: v if evaluated else np.full(args.num_seeds, np.nan) for k, v in evals.items()}
+        wall_time = time.time()
         for i, path in enumerate(csv_paths):
-            row = {"global_step": step, "wall_time": repr(time.time()),
-                   **{k: repr(float(v[i])) if np.isfinite(v[i]) else "" for k, v in metrics.items()}}
+            values = {k: float(metrics[k][i]) for k in columns[2:] if np.isfinite(metrics[k][i])}
+            cells = [repr(values[k]) if k in values else "" for k in columns[2:]]  # blank: non-finite or not measured
             with open(path, "a", newline="") as f:
-                writer = csv.DictWriter(f, fields, extrasaction="ignore")
                 if f.tell() == 0:  # a new file
-                    writer.writeheader()
-                writer.writerow(row)
-            scalars = {k: float(row[k]) for k in fields[2:] if row.get(k, "") != ""}  # the CSV's values
+                    csv.writer(f).writerow(columns)
+                csv.writer(f).writerow([step, repr(wall_time), *cells])
             if writers:
-                for k, v in scalars.items():
-                    writers[i].add_scalar(k, v, step, walltime=float(row["wall_time"]))
+                for k, v in values.items():
+                    writers[i].add_scalar(k, v, step, walltime=wall_time)
                 writers[i].flush()
             if trackers:
-                trackers[i].log(scalars, step=step)
+                trackers[i].log(values, step=step)
         print(f"step {step:>10,} | {sps:8,.0f} SPS | ETA {(args.total_timesteps - step) / sps / 60:6.1f} min | train "
               f"return {_nanmean(metrics['charts/episodic_return']):7.2f} | eval return "
               f"{_nanmean(evals[EVAL_KEYS[0]]):7.2f} | success {_nanmean(evals[EVAL_KEYS[2]]):4.0%}", flush=True)
         if "compile" not in startup:  # from `started` to the first row; compile: tracing, lowering and XLA's
             startup["compile"] = sum(s for e, s in compiles if e.startswith("/jax/core/compile/"))
             startup["first chunk"] = time.time() - t_first - startup["compile"]
-            hits = sum(e == "/jax/compilation_cache/cache_hits" for e, _ in compiles)
+            hits = sum(e == "/jax/compilation_cache/cache_retrieval_time_sec" for e, _ in compiles)  # one per hit
             print(f"start-up: first row after {time.time() - started:.0f} s (" + ", ".join(
                 f"{k} {v:.0f} s" for k, v in startup.items()) + f"; {hits} programs from the compile cache)")
         for i in np.flatnonzero(np.any(list(nonfinite.values()), 0)):
@@ -783,8 +747,7 @@ def run(args: Args, env, eval_env=None, fns: TrainFns | None = None, started: fl
         if not code and (step >= next_ckpt or finished):
             save_checkpoints(ckpt_paths, args, state, run_names, step)
             last_good, next_ckpt = ckpt_paths[0], (step // args.checkpoint_every + 1) * args.checkpoint_every
-    jax.monitoring.unregister_event_duration_listener(listeners[0])  # also when no chunk ran (nothing to do)
-    jax.monitoring.unregister_event_listener(listeners[1])
+    jax.monitoring.unregister_event_duration_listener(listener)  # also when no chunk ran (nothing to do)
     for close in [w.close for w in writers] + [t.finish for t in trackers]:
         close()
     if not code and step < args.total_timesteps:
@@ -795,18 +758,8 @@ def run(args: Args, env, eval_env=None, fns: TrainFns | None = None, started: fl
     return code
 
 
-def process_start() -> float:
-    """The Unix time this process started (Linux's /proc; elsewhere: now)."""
-    try:
-        with open("/proc/self/stat") as stat, open("/proc/uptime") as uptime:
-            ticks = int(stat.read().rsplit(")", 1)[1].split()[19])  # field 22, starttime, in clock ticks
-            return time.time() - float(uptime.read().split()[0]) + ticks / os.sysconf("SC_CLK_TCK")
-    except (OSError, ValueError, IndexError):
-        return time.time()
-
-
 if __name__ == "__main__":
-    started, t_main = process_start(), time.time()  # JAX's persistent compilation cache, shared by the scripts:
+    t_main = time.time()  # JAX's persistent compilation cache, shared by the scripts:
     jax.config.update("jax_compilation_cache_dir",
                       os.path.expanduser(os.environ.get("JAX_COMPILATION_CACHE_DIR", "~/.cache/flowrl-g1/jax")))
     args = tyro.cli(Args)
@@ -819,8 +772,8 @@ if __name__ == "__main__":
     seeds_per_device, t_env = args.num_seeds // num_devices(args), time.time()  # a device's seeds: one env batch
     env = G1WindowEnv(EnvConfig(impl=args.impl), num_envs=args.num_envs * seeds_per_device)
     eval_env = G1WindowEnv(EnvConfig(impl=args.impl), num_envs=args.num_eval_envs * seeds_per_device)
-    startup = {"imports": t_main - started, "args": t_env - t_main, "env": time.time() - t_env}
+    startup = {"imports": t_main - STARTED, "args": t_env - t_main, "env": time.time() - t_env}
     try:
-        sys.exit(run(args, env, eval_env, started=started, startup=startup))
+        sys.exit(run(args, env, eval_env, started=STARTED, startup=startup))
     except CheckpointError as e:
         sys.exit(f"{os.path.basename(__file__)}: {e}")

@@ -444,7 +444,7 @@ def vmap_mapped(tree):
     """Per leaf of `tree`: does jax.vmap give it a batch axis? False only for the fields of a vmappable type
     that vmap leaves whole, such as the buffers mujoco.mjx's Warp Data shares among all envs of a batch
     (mujoco.mjx.warp.types.DATA_NON_VMAP); jnp.stack would give those a seed axis that Warp rejects. The
-    over_seeds below and evaluation use it to run several seeds in one process."""
+    over_seeds (and so batched) below and evaluation use it to run several seeds in one process."""
     tree = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), tree)
     out = jax.eval_shape(jax.vmap(lambda _: jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), tree)),
                          jnp.arange(2))
@@ -475,6 +475,20 @@ def over_seeds(f):
         return jax.tree.map(lambda x, mapped: x if mapped else jnp.broadcast_to(x, (n, *x.shape)), out,
                             vmap_mapped(out))
     return g
+
+
+@functools.cache
+def batched(fns, devices: int = 1):
+    """A training script's make_train result `fns`: its init, chunk and evaluate over a leading seed axis (over_seeds),
+    jitted, cached per `fns`; on several local devices, jax.shard_map runs each device's own seeds, with no
+    communication (hence check_vma off)."""
+    mesh = jax.sharding.Mesh(np.array(jax.local_devices()[:devices]), "seeds")
+
+    def split(f):
+        return over_seeds(f) if devices == 1 else jax.shard_map(
+            over_seeds(f), mesh=mesh, in_specs=jax.P("seeds"), out_specs=jax.P("seeds"), check_vma=False)
+    donate = () if jax.default_backend() == "cpu" else (0,)  # donation saves a copy of the state on GPU
+    return jax.jit(split(fns.init)), jax.jit(split(fns.chunk), donate_argnums=donate), jax.jit(split(fns.evaluate))
 
 
 # ----------------------------------------------------------------------------------------------

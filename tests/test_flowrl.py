@@ -4,8 +4,10 @@ Python loop (CSV, checkpoint, resume), the update guard and the loop's non-finit
 and a smoke run of the real script on the G1 env (fresh compile, then resume from the cache)."""
 
 import csv
+import importlib.machinery
 import math
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -419,7 +421,9 @@ def test_toy_resume_with_no_tensorboard_and_track(toy, tmp_path, monkeypatch):
         def finish(self):
             self.finished = True
 
-    monkeypatch.setitem(sys.modules, "wandb", types.SimpleNamespace(init=Run))
+    wandb = types.ModuleType("wandb")  # a module with a spec, which validate_args' find_spec looks for
+    wandb.__spec__, wandb.init = importlib.machinery.ModuleSpec("wandb", None), Run
+    monkeypatch.setitem(sys.modules, "wandb", wandb)
     monkeypatch.chdir(tmp_path)
     saved_step = flowrl.read_checkpoint(str(run_dir / CKPT))["global_step"]
     args = flowrl.dataclasses.replace(toy["args"], total_timesteps=saved_step + 800, tensorboard=False, track=True,
@@ -542,6 +546,10 @@ def test_g1_smoke_run_and_resume(tmp_path):
                            capture_output=True, text=True, timeout=600)
     assert first.returncode == 0, first.stdout[-3000:] + first.stderr[-3000:]
     assert "parameters: actor" in first.stdout
+    # After the first row, one line of where the start-up went (run's docstring; docs/ALGORITHMS.md 7).
+    startup = (r"\nstart-up: first row after \d+ s \(imports \d+ s, args \d+ s, env \d+ s, init \d+ s, compile \d+ s, "
+               r"first chunk \d+ s; (\d+) programs from the compile cache\)\n")
+    assert re.search(startup, first.stdout), first.stdout
     run_dirs = sorted((tmp_path / "runs").iterdir())
     assert [d.name.split("__")[:2] for d in run_dirs] == [["flowrl", "1"]]
     rows = {d: read_csv(d / "metrics.csv") for d in run_dirs}
@@ -574,3 +582,4 @@ def test_g1_smoke_run_and_resume(tmp_path):
         assert [int(x["global_step"]) for x in read_csv(d / "metrics.csv")] == [16, 32, 48, 64, 80]
         assert flowrl.read_checkpoint(str(d / CKPT))["global_step"] == 80
     assert big_programs() == compiled  # the resumed process compiled nothing new: all from the persistent cache
+    assert int(re.search(startup, second.stdout)[1]) >= 1, second.stdout  # the chunk's program at least

@@ -19,7 +19,7 @@ RUN_FIELDS = {"exp_name", "seed", "num_seeds", "num_devices", "impl", "total_tim
 SKELETON = ["Args", "init_params", "Batch", "Learner", "update", "RunnerState", "TrainFns", "make_train"]
 # Defined below it: the infrastructure a learner may skip, which only `run` and `__main__` call.
 INFRASTRUCTURE = ["validate_args", "validate_shared_args", "save_checkpoints", "read_checkpoint", "load_checkpoints",
-                  "truncate_csv", "batched", "run"]
+                  "truncate_csv", "run"]
 
 
 

@@ -6,7 +6,7 @@ snqf.py and sac.py on the mixed probe env (every probe at once), against an unin
 Also each script's `evaluate` on an env that records what it is sent (probe_envs.EpisodesEnv): the
 deterministic policy's actions, episodes of different lengths, successes and returns of first episodes only.
 
-Per script, one compiled chunk (the scripts' own `batched`) trains all six probes at once, one per vmapped seed,
+Per script, one compiled chunk (g1_window_env.batched) trains all six probes at once, one per vmapped seed,
 for 8,000 env steps each (PPO 5,120); the resume test runs the same compiled chunk through the script's `run`.
 (init and evaluate, which run briefly, are compiled at XLA's lowest optimisation level by tests/fast_jit.py; the
 chunk is not: there the slower code, 2.5x, would cost more than the faster compile saves.) The critics are read

@@ -52,7 +52,7 @@ def test_diff_against_flowrl_is_only_the_algorithm():
     # the end, bar the update's Q_beta*/V block, the actor_loss call's arguments and the method's own argument
     # checks, are byte-identical.
     flowrl, ours = (ROOT / "flowrl.py").read_text(), (ROOT / "snqf.py").read_text()
-    sections = [("\nimport csv", "    lam: float"), ("    learning_rate: float", "\ndef init_params("),
+    sections = [("\nimport csv", "    lam: float"), ("    learning_rate: float", "\nTARGET_NETWORKS = "),
                 ("\ndef q_values(", "\ndef weight_stats("), ("\ndef weight_stats(", "\n\n\n# --- "),
                 ("# --- Replay buffer", '    metrics = {"losses/qf_loss"'),
                 ('        learner = adam_step(tx, learner, "actor"', FENCE),
