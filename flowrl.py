@@ -698,7 +698,7 @@ def run(args: Args, env, eval_env=None, fns: TrainFns | None = None, started: fl
     deadline, finished = started + (args.time_limit or math.inf), start >= args.total_timesteps  # (nothing to do)
     print("compiling the training chunk (a GPU: 1-3 minutes, seconds from a warm cache; a CPU: 3-10 minutes)")
     compiles = []  # (event, seconds) of JAX's compile steps and compile-cache reads up to the first row
-    listener = lambda event, seconds, **_: compiles.append((event, seconds))  # for the start-up line
+    listener = lambda event, seconds, *_, **__: compiles.append((event, seconds))  # for the start-up line
     jax.monitoring.register_event_duration_secs_listener(listener)
     t_first = time.time()
     while not finished:
