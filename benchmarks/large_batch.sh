@@ -7,13 +7,14 @@
 # sampled 256 times (the study's count) at 1/64 updates per new transition.
 #
 #   bash benchmarks/large_batch.sh OUTDIR SECONDS [SCRIPTS]     # SCRIPTS: default "flowrl sac snqf"
+#   IMPL=warp bash benchmarks/large_batch.sh ...                 # MJX implementation: jax (default) or warp
 #
 # Every process stops cleanly at --time-limit (SECONDS - 60, counted from its start) with its last evaluation and
 # checkpoint, or at 2,048,000 env steps. Logs and CSVs land in OUTDIR (benchmarks/concurrent_runs.sh).
 set -u
 out=$1; seconds=$2; scripts=${3:-flowrl sac snqf}
 limit=$((seconds - 60))
-C="--seed 1 --num-seeds 2 --impl jax --network plain --hidden 512 --recent-fraction 0.2 --no-obs-norm"
+C="--seed 1 --num-seeds 2 --impl ${IMPL:-jax} --network plain --hidden 512 --recent-fraction 0.2 --no-obs-norm"
 C="$C --num-envs 1024 --updates-per-step 16 --batch-size 16384 --compute-dtype bfloat16 --learning-starts 16384"
 C="$C --total-timesteps 2048000 --eval-every 256000 --checkpoint-every 256000 --no-save-buffer --time-limit $limit"
 FLOW="--cfm-reduction mean --cfm-target squashed --no-eval-deterministic"
