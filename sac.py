@@ -374,8 +374,7 @@ def make_train(args: Args, env, eval_env=None) -> TrainFns:
         counted = jnp.broadcast_to(counted[:, None], do_policy.shape)  # per update: (steps_per_chunk, updates_per_step)
         losses = {**metrics, **policy_metrics}  # policy_metrics are zeros where not do_policy
         nonfinite = {k: jnp.any(~jnp.isfinite(v) & counted) for k, v in losses.items()}
-        nonfinite |= {f"params/{k}": ~jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(p)]))
-                      for k, p in state.learner.params.items()}
+        nonfinite |= {f"params/{k}": ~simba.all_finite(p) for k, p in state.learner.params.items()}
         undo = jnp.any(jnp.stack(list(nonfinite.values())))
         state = state._replace(learner=jax.tree.map(lambda old, new: jnp.where(undo, old, new), start, state.learner))
         return state, ({**episode_metrics(episodes), "charts/nonfinite_transitions": jnp.sum(dropped).astype(float),
@@ -604,7 +603,7 @@ def run(args: Args, env, eval_env=None, fns: TrainFns | None = None, started: fl
     """Train args.num_seeds seeds; returns the exit code (1 after a non-finite chunk). `fns`: a make_train result of
     the same env and args (bar the loop's fields) to reuse (tests); `started`: when --time-limit's clock started
     (STARTED); `startup`: the seconds of the start-up's earlier parts, printed with the first row."""
-    started, startup, t0 = time.time() if started is None else started, dict(startup or {}), time.time()
+    started, startup, t_init = time.time() if started is None else started, dict(startup or {}), time.time()
     validate_args(args)
     fns = make_train(args, env, eval_env) if fns is None else fns
     seeds, (init, chunk, evaluate) = np.arange(args.seed, args.seed + args.num_seeds), batched(fns, num_devices(args))
@@ -618,7 +617,7 @@ def run(args: Args, env, eval_env=None, fns: TrainFns | None = None, started: fl
     else:
         state, run_names, start = init(keys), [f"{args.exp_name}__{s}__{int(time.time())}" for s in seeds], 0
     jax.block_until_ready(state)
-    startup["init"] = time.time() - t0  # init, its compile included, or the checkpoint's load
+    startup["init"] = time.time() - t_init  # init, its compile included, or the checkpoint's load
     root = os.path.dirname(os.path.dirname(os.path.abspath(args.resume))) if args.resume else "runs"
     run_dirs = [os.path.join(root, name) for name in run_names]
     for d in run_dirs:

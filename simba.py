@@ -201,6 +201,11 @@ def rsnorm_update(state: RSNormState, batch: jax.Array) -> RSNormState:
     return RSNormState(mean, m2 / total, total)
 
 
+def all_finite(tree) -> jax.Array:
+    """() bool: every element of every leaf of `tree` (e.g. a network's parameters) is finite."""
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)]))
+
+
 def rsnorm_update_finite(state: RSNormState, batch: jax.Array) -> RSNormState:
     """rsnorm_update with `batch`, skipped (the state unchanged) if the batch holds a non-finite value."""
     ok = jnp.all(jnp.isfinite(batch))

@@ -34,6 +34,7 @@ import optax
 from jax.extend import core as jcore
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import simba  # noqa: E402
 
 OBS, ACT = 107, 37  # g1-window-v0
 
@@ -160,8 +161,7 @@ def timed_program(args, one_update, scan: int, guard: bool):
                                                          jnp.arange(scan).reshape(-1, per_step))
         counted = jnp.broadcast_to(counted[:, None], loss.shape)  # per update, as the chunk's guard
         nonfinite = [jnp.any(~jnp.isfinite(v) & counted) for v in losses.values()]
-        nonfinite += [~jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(p)]))
-                      for p in new.params.values()]
+        nonfinite += [~simba.all_finite(p) for p in new.params.values()]
         undo = jnp.any(jnp.stack(nonfinite))
         return jax.tree.map(lambda o, n: jnp.where(undo, o, n), learner, new), loss.reshape(-1)
     return run

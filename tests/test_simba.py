@@ -324,3 +324,13 @@ def test_mlp_init_is_jaxrl_m_default_init():
         assert w.shape == (a, b) and np.abs(w).max() <= limit and np.abs(w).max() > 0.95 * limit
         np.testing.assert_allclose(w.var(), limit**2 / 3, rtol=0.15)  # uniform(-l, l) has variance l^2 / 3
         np.testing.assert_array_equal(np.asarray(layer["b"]), 0.0)
+
+
+def test_all_finite_is_false_for_one_nan_or_inf_anywhere_in_the_tree():
+    params = simba.init(jax.random.PRNGKey(0), 5, 2, hidden=8, num_blocks=1)
+    assert bool(simba.all_finite(params))
+    for bad in (np.nan, np.inf, -np.inf):
+        leaves, treedef = jax.tree.flatten(params)
+        leaves[-1] = leaves[-1].at[(0,) * leaves[-1].ndim].set(bad)  # one element of the last leaf
+        assert not bool(simba.all_finite(jax.tree.unflatten(treedef, leaves))), bad
+    assert not bool(jax.jit(simba.all_finite)({"a": jnp.ones(3), "b": jnp.array([1.0, np.nan])}))
