@@ -8,6 +8,12 @@
 #
 #   bash benchmarks/large_batch.sh OUTDIR SECONDS [SCRIPTS]     # SCRIPTS: default "flowrl sac snqf"
 #   IMPL=warp bash benchmarks/large_batch.sh ...                 # MJX implementation: jax (default) or warp
+#   bash benchmarks/large_batch.sh OUTDIR SECONDS "sac:u64 sac:lr1e3"   # SCRIPT:VARIANT, a variant's flags last
+#   DRY_RUN=1 bash benchmarks/large_batch.sh ...                 # print the commands, run nothing
+#
+# Variants (docs/BENCHMARKS.md 4.21's next step, at the same 256 sampled uses per transition): u64 makes 4x the
+# gradient steps (64 updates of batch 4,096 per batched step), u32 2x (32 of 8,192), lr1e3 keeps the sampling and
+# raises the learning rate to 1e-3. Their runs are named lb_<script>_<variant>.
 #
 # Every process stops cleanly at --time-limit (SECONDS - 60, counted from its start) with its last evaluation and
 # checkpoint, or at 2,048,000 env steps. Logs and CSVs land in OUTDIR (benchmarks/concurrent_runs.sh).
@@ -19,6 +25,14 @@ C="$C --num-envs 1024 --updates-per-step 16 --batch-size 16384 --compute-dtype b
 C="$C --total-timesteps 2048000 --eval-every 256000 --checkpoint-every 256000 --no-save-buffer --time-limit $limit"
 FLOW="--cfm-reduction mean --cfm-target squashed --no-eval-deterministic"
 declare -A extra=([flowrl]="$FLOW" [snqf]="$FLOW" [sac]="--init-alpha 0.01 --target-entropy -18.5")
+declare -A variant=([u64]="--updates-per-step 64 --batch-size 4096" [u32]="--updates-per-step 32 --batch-size 8192"
+                    [lr1e3]="--learning-rate 1e-3")
 specs=()
-for s in $scripts; do specs+=("$s.py $C ${extra[$s]} --exp-name lb_$s"); done
+for entry in $scripts; do
+  s=${entry%%:*}; v=${entry#"$s"}; v=${v#:}
+  [ -n "${extra[$s]+x}" ] || { echo "large_batch.sh: unknown script '$s' (flowrl, sac, snqf)" >&2; exit 2; }
+  [ -z "$v" ] || [ -n "${variant[$v]+x}" ] || { echo "large_batch.sh: unknown variant '$v' (${!variant[*]})" >&2; exit 2; }
+  specs+=("$s.py $C ${extra[$s]} ${v:+${variant[$v]} }--exp-name lb_$s${v:+_$v}")
+done
+[ -n "${DRY_RUN:-}" ] && { printf "%s\n" "${specs[@]}"; exit 0; }  # the commands only (tests/test_reference_setup.py)
 bash "$(dirname "$0")/concurrent_runs.sh" "$seconds" "$out" "${specs[@]}"

@@ -170,3 +170,56 @@ def test_sac_log_std_clip_is_jaxrl_m_policy():
     np.testing.assert_allclose(a, np.tanh(x), rtol=1e-5, atol=1e-6)
     keep = np.all(np.abs(x) < 5, -1)  # where 1 - tanh^2 is representable in float64 without cancellation
     np.testing.assert_allclose(np.asarray(log_pi)[keep], ref[keep], rtol=1e-4, atol=1e-3)
+
+
+def large_batch_lines(scripts: str, **env) -> list:
+    """benchmarks/large_batch.sh's commands for SCRIPTS (its DRY_RUN mode), one line each."""
+    import subprocess
+    return subprocess.run(["bash", str(ROOT / "benchmarks" / "large_batch.sh"), "/tmp/unused", "1600", scripts],
+                          env={"PATH": "/usr/bin:/bin", "DRY_RUN": "1", **env}, capture_output=True, text=True,
+                          check=True).stdout.splitlines()
+
+
+def large_batch_commands(scripts: str) -> dict:
+    """The same commands parsed and validated (impl 'jax': Warp is not installed here), {exp_name: (module, Args)}."""
+    commands = {}
+    for line in large_batch_lines(scripts):
+        script, *argv = shlex.split(line)
+        mod = REFERENCE[script.removesuffix(".py")][0]
+        args = tyro.cli(mod.Args, args=argv)
+        mod.validate_args(args)
+        commands[args.exp_name] = (mod, args)
+    return commands
+
+
+def test_large_batch_run_is_the_reference_bar_the_sampling():
+    """Issue 20's large-batch run (docs/BENCHMARKS.md 4.21): the reference choices on every point but the sampling,
+    256 sampled uses per transition as in the study, and each variant changes only what its name says."""
+    runs = large_batch_commands("flowrl sac snqf flowrl:u64 sac:u32 snqf:lr1e3")
+    assert sorted(runs) == ["lb_flowrl", "lb_flowrl_u64", "lb_sac", "lb_sac_u32", "lb_snqf", "lb_snqf_lr1e3"]
+    sampling = {"num_envs", "updates_per_step", "batch_size", "learning_starts", "eval_deterministic"}
+    for name in ("lb_flowrl", "lb_snqf"):
+        mod, args = runs[name]
+        reference = REFERENCE[name.removeprefix("lb_")][1]
+        assert {k: getattr(args, k) for k in reference if k not in sampling} == {
+            k: v for k, v in reference.items() if k not in sampling}
+    _, args = runs["lb_sac"]
+    assert (args.network, args.hidden, args.recent_fraction, args.obs_norm, args.target_entropy, args.init_alpha) == (
+        "plain", 512, 0.2, False, -18.5, 0.01)
+    for name, (mod, args) in runs.items():
+        assert (args.impl, args.num_envs, args.compute_dtype, args.num_seeds) == ("jax", 1024, "bfloat16", 2)
+        uses = args.updates_per_step * args.batch_size / args.num_envs  # sampled uses of each transition
+        assert uses == 256, (name, uses)
+        base = runs[name.split("_")[0] + "_" + name.split("_")[1]][1]
+        changed = {k for k in vars(args) if getattr(args, k) != getattr(base, k)} - {"exp_name"}
+        assert changed == {"lb_flowrl_u64": {"updates_per_step", "batch_size"}, "lb_sac_u32": {
+            "updates_per_step", "batch_size"}, "lb_snqf_lr1e3": {"learning_rate"}}.get(name, set()), (name, changed)
+    assert all("--impl warp " in line for line in large_batch_lines("flowrl sac", IMPL="warp"))
+
+
+def test_large_batch_rejects_unknown_names():
+    import subprocess
+    for scripts, message in (("ppo", "unknown script 'ppo'"), ("sac:u7", "unknown variant 'u7'")):
+        done = subprocess.run(["bash", str(ROOT / "benchmarks" / "large_batch.sh"), "/tmp/unused", "600", scripts],
+                              env={"DRY_RUN": "1", "PATH": "/usr/bin:/bin"}, capture_output=True, text=True)
+        assert done.returncode == 2 and message in done.stderr, (scripts, done)
