@@ -1,7 +1,8 @@
 """Tests for flowrl.py: losses vs numpy transcriptions of Eqs. 2-4, the flow sampler, stop-gradients,
 argument checks, the replay buffer's non-finite guard, learning on the toy bandit through the real
-Python loop (CSV, checkpoint, resume), the update guard and the loop's non-finite stop, vmapped seeds,
-and a smoke run of the real script on the G1 env (fresh compile, then resume from the cache)."""
+Python loop (CSV, checkpoint, resume), RSNorm replayed over a chunk, the update guard and the loop's
+non-finite stop, vmapped seeds, and a smoke run of the real script on the G1 env (fresh compile, then
+resume from the cache)."""
 
 import csv
 import importlib.machinery
@@ -24,6 +25,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 
 import flowrl  # noqa: E402
+import rsnorm_replay  # noqa: E402
 import simba  # noqa: E402
 from event_files import assert_events_match_csv, event_files  # noqa: E402
 from subprocess_env import FAST_COMPILE, cpu_env  # noqa: E402
@@ -478,6 +480,17 @@ def test_nonfinite_observations_are_counted_and_kept_out(toy):
     assert int(new.buffer.size[0]) == min(int(state.buffer.size[0]) + (steps - 1) * n, TOY["buffer_size"])
     np.testing.assert_allclose(float(new.obs_norm.count[0]), float(state.obs_norm.count[0]) + (steps - 1) * n)
     assert np.all(np.isfinite(new.obs_norm.mean)) and not any(bool(v[0]) for v in nonfinite.values())
+    rsnorm_replay.replay_seed(flowrl, toy["args"], toy["env"], state, new, 0)  # the later steps' batches, in order
+
+
+def test_chunk_replays_rsnorm_and_acts_on_the_updated_statistics(toy):
+    """Issue 42: a chunk from the toy run's checkpoint with a fresh RSNorm and first observations 100 + 50 s, replayed
+    step by step from the buffer rows it wrote (tests/rsnorm_replay.py, the replay of snqf.py's and sac.py's chunks
+    too): the statistics are simba.rsnorm_update folded over each step's observations, and the first step's
+    actions are the policy's on its observations normalised with the statistics that step's batch gave, not with
+    the chunk's first or last ones. (The replay of a chunk whose first batch is NaN: the test above.)"""
+    _, chunk, _ = flowrl.batched(toy["fns"], 1)
+    rsnorm_replay.check_chunk(flowrl, toy["args"], toy["env"], chunk, load_state(toy, toy["run_dir"] / CKPT))
 
 
 def test_nonfinite_stops_the_loop_and_keeps_the_checkpoint(toy, capsys):

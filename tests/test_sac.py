@@ -22,6 +22,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 
+import rsnorm_replay  # noqa: E402
 import sac  # noqa: E402
 import simba  # noqa: E402
 from event_files import assert_events_match_csv, event_files  # noqa: E402
@@ -480,37 +481,17 @@ def _seed(tree, i):
     return jax.tree.map(lambda x: x[i], tree)
 
 
-def test_chunk_updates_rsnorm_with_its_observations_and_acts_on_the_updated_statistics(toy):
-    """Issue 41's gap: a fresh normaliser and observations with a large offset and scale (100 + 50 s) in the envs at
-    a trained state's chunk start. After the chunk, RSNorm's statistics are simba.rsnorm_update folded over the raw
-    observations the chunk wrote to the buffer, batch by batch (a frozen normaliser would keep the fresh one); the
-    first step's actions are the policy's on its observations normalised with the statistics that step's batch
-    updated, not with those at the chunk's start (all clipped to +10 here: another action)."""
+def test_chunk_replays_rsnorm_and_acts_on_the_updated_statistics(toy):
+    """Issues 41 and 42: a chunk from a trained state with a fresh RSNorm and first observations 100 + 50 s, replayed
+    step by step from the buffer rows it wrote (tests/rsnorm_replay.py, the replay of flowrl.py's and snqf.py's
+    chunks too): in each seed the statistics are simba.rsnorm_update folded over each step's observations (a frozen
+    normaliser would keep the fresh one), and the first step's actions are the policy's on its observations
+    normalised with the statistics that step's batch gave, not with the chunk's first or last ones (all clipped to
+    +10 with the fresh ones: another action). Seed 1's env 0 starts on a NaN observation: that seed leaves its first
+    batch out of RSNorm whole and acts on the fresh statistics; seed 0's, in the same vmapped chunk, is unaffected."""
     _, chunk, _ = sac.batched(toy["fns"], 1)
     state = _stacked_state(toy, toy["dir"] / toy["names"][0] / CKPT)
-    fresh = jax.tree.map(lambda x: jnp.stack([x, x]), simba.rsnorm_init(3))
-    state = state._replace(obs_norm=fresh, env_state=state.env_state._replace(obs=100 + 50 * state.env_state.obs))
-    new, _ = chunk(state)
-    n, steps, args = TOY["num_envs"], TOY["steps_per_chunk"], toy["args"]
-    for i in range(2):
-        rows = (int(state.buffer.ptr[i]) + np.arange(steps * n)) % TOY["buffer_size"]
-        obs = np.asarray(new.buffer.obs[i])[rows].reshape(steps, n, 3)
-        np.testing.assert_array_equal(obs[0], np.asarray(state.env_state.obs[i]))
-        norm = first = simba.rsnorm_update(_seed(fresh, i), obs[0])
-        for batch in obs[1:]:
-            norm = simba.rsnorm_update(norm, batch)
-        _close(_seed(new.obs_norm, i), norm, rtol=1e-5, atol=1e-5)
-        assert float(new.obs_norm.count[i]) == pytest.approx(1e-4 + steps * n)
-        assert 50 < float(first.mean[0]) < 150 and float(first.var[0]) > 10  # the first batch's offset and scale
-        # the first step's actions, replayed from the chunk's key (iteration: split; collect: split, noise)
-        k_noise = jax.random.split(jax.random.split(state.key[i])[1])[1]
-        noise = jax.random.normal(k_noise, (n, 2))
-
-        def act(stats):
-            x = simba.rsnorm_apply(stats, jnp.asarray(obs[0]), clip=args.obs_clip)
-            return np.asarray(sac.sample_action(_seed(state.learner.params["actor"], i), x, noise, BOUNDS)[0])
-        np.testing.assert_allclose(np.asarray(new.buffer.action[i])[rows[:n]], act(first), rtol=1e-5, atol=1e-6)
-        assert np.max(np.abs(act(_seed(fresh, i)) - act(first))) > 0.05
+    rsnorm_replay.check_chunk(sac, toy["args"], toy["env"], chunk, state, nan_seeds=(1,))
 
 
 def test_nonfinite_update_undoes_the_chunk_of_that_seed_only(toy):

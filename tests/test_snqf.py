@@ -1,5 +1,6 @@
 """Tests for snqf.py: the diff against flowrl.py is only the algorithmic change, the SNQF weights and loss,
-argument checks, and learning on the toy bandit through the real Python loop (CSV and checkpoint)."""
+argument checks, RSNorm over a chunk (replayed), and learning on the toy bandit through the real Python loop (CSV
+and checkpoint)."""
 
 import csv
 import difflib
@@ -18,6 +19,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 
+import rsnorm_replay  # noqa: E402
 import snqf  # noqa: E402
 import simba  # noqa: E402
 from fast_jit import fast_jit  # noqa: E402
@@ -137,19 +139,28 @@ def test_validate_defaults_and_cli():
     assert out.returncode == 0 and "--alpha-relative" in out.stdout and "--expectile" not in out.stdout
 
 
-def test_chunk_updates_rsnorm_over_the_observations_it_collects():
-    """Issue 41's gap: a chunk that kept state.obs_norm as it was would pass the learning tests (the toy's observations
-    are of unit scale). After two chunks (the warm-up's, then one that updates), the RSNorm state is the merge of the
-    prior (count 1e-4, mean 0, var 1) with every observation collected, which the buffer holds in order, in float64
-    numpy; and is that of simba.rsnorm_update applied batched step by batched step."""
+@pytest.fixture(scope="module")
+def small():
+    """A small snqf.py on the toy bandit: its compiled chunk and the state after two chunks (the warm-up's, then one
+    that updates)."""
     args = snqf.Args(num_envs=4, updates_per_step=2, batch_size=16, steps_per_chunk=4, buffer_size=512,
                      learning_starts=16, hidden=16, expansion=1)
-    fns = snqf.make_train(args, ToyBandit())
+    env = ToyBandit()
+    fns = snqf.make_train(args, env)
     state = fast_jit(fns.init)(jax.random.PRNGKey(3))
     chunk = fast_jit(fns.chunk)
     for _ in range(2):
         state, (metrics, nonfinite) = chunk(state)
         assert not any(bool(v) for v in nonfinite.values())
+    return dict(args=args, env=env, chunk=chunk, state=state, metrics=metrics)
+
+
+def test_chunk_updates_rsnorm_over_the_observations_it_collects(small):
+    """Issue 41's gap: a chunk that kept state.obs_norm as it was would pass the learning tests (the toy's observations
+    are of unit scale). After two chunks (the warm-up's, then one that updates), the RSNorm state is the merge of the
+    prior (count 1e-4, mean 0, var 1) with every observation collected, which the buffer holds in order, in float64
+    numpy; and is that of simba.rsnorm_update applied batched step by batched step."""
+    args, state, metrics = small["args"], small["state"], small["metrics"]
     assert np.isfinite(metrics["losses/qf_loss"])  # the second chunk updated
     n = 2 * args.steps_per_chunk * args.num_envs
     assert int(state.buffer.size) == n
@@ -166,6 +177,20 @@ def test_chunk_updates_rsnorm_over_the_observations_it_collects():
         norm = simba.rsnorm_update(norm, state.buffer.obs[k:k + args.num_envs])
     for a, b in zip(norm, state.obs_norm, strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
+
+
+def test_chunk_replays_rsnorm_and_acts_on_the_updated_statistics(small):
+    """Issue 42: two chunks from the state after the warm-up, each with a fresh RSNorm and first observations
+    100 + 50 s, replayed step by step from the buffer rows they wrote (tests/rsnorm_replay.py, the replay of
+    flowrl.py's and sac.py's chunks too): the statistics are simba.rsnorm_update folded over each step's
+    observations, and the first step's actions are the policy's on its observations normalised with the statistics
+    that step's batch gave, not with the chunk's first or last ones. In the second chunk env 0 starts on a NaN
+    observation: the first batch is left out of RSNorm whole, the other envs act on the fresh statistics, and the
+    later steps count."""
+    chunk = rsnorm_replay.with_seed_axis(small["chunk"])
+    state = jax.tree.map(lambda x: x[None], small["state"])
+    _, state, _ = rsnorm_replay.check_chunk(snqf, small["args"], small["env"], chunk, state)
+    rsnorm_replay.check_chunk(snqf, small["args"], small["env"], chunk, state, nan_seeds=(0,))
 
 
 TOY = dict(num_envs=16, updates_per_step=4, batch_size=128, steps_per_chunk=25, buffer_size=20_000,
