@@ -63,8 +63,7 @@ import tensorboardX
 import tyro
 
 import simba
-from g1_window_env import (EVAL_KEYS, EnvConfig, G1WindowEnv, batched, episode_metrics, episode_stats,
-                           evaluate_policy)
+from g1_window_env import EVAL_KEYS, EnvConfig, G1WindowEnv, batched, episode_metrics, episode_stats, evaluate_policy
 
 
 @dataclasses.dataclass
@@ -119,9 +118,8 @@ NETWORKS = {"simba": ("simba", "simba"), "plain": ("plain_critic", "plain_actor"
 def init_params(key: jax.Array, args: Args, obs_size: int, action_size: int) -> dict:
     """PPO's parameters: actor mu_theta (its head starts at scale 0.01, the references' orthogonal gain), its log_std
     vector and the critic V_phi (separate networks)."""
-    critic_kind, actor_kind = NETWORKS[args.network]
+    (critic_kind, actor_kind), net = NETWORKS[args.network], dict(hidden=args.hidden, expansion=args.expansion)
     k_actor, k_critic = jax.random.split(key)
-    net = dict(hidden=args.hidden, expansion=args.expansion)
     return {
         "actor": simba.init(k_actor, obs_size, action_size, num_blocks=args.actor_blocks, kind=actor_kind,
                             out_scale=0.01, **net),
@@ -364,7 +362,6 @@ def make_train(args: Args, env, eval_env=None) -> TrainFns:
         k_init, k_eval = jax.random.split(key)
         state, (metrics, nonfinite) = jax.lax.scan(lambda s, _: chunk(s), init(k_init), None, length=num_chunks)
         return state, {**metrics, **evaluate(state, k_eval)}, nonfinite
-
     return TrainFns(init, chunk, evaluate, train, num_chunks, 0)
 
 
@@ -465,8 +462,7 @@ def save_checkpoints(paths: list, args: Args, state, run_names: list, global_ste
 
 
 def read_checkpoint(path: str) -> dict:
-    """The JSON header of one checkpoint of this script, checked; no tensor is read. Only safetensors files are read
-    (a pickle or an .npz of an older version is refused as any other file, by the header length it does not hold)."""
+    """The JSON header of one checkpoint (a safetensors file) of this script, checked; no tensor is read."""
     script = os.path.basename(__file__)
     try:
         with safetensors.safe_open(path, "np") as f:
@@ -491,9 +487,8 @@ def read_checkpoint(path: str) -> dict:
 
 def check_resume_args(args: Args, saved: dict) -> None:
     """Every field outside RESUMABLE_CHANGES must match the checkpoint's (one absent on either side differs)."""
-    differ = [k for k in {**saved, **vars(args)}
-              if k not in RESUMABLE_CHANGES and saved.get(k, KeyError) != getattr(args, k, KeyError)]
-    if differ:
+    if differ := [k for k in {**saved, **vars(args)}
+                  if k not in RESUMABLE_CHANGES and saved.get(k, KeyError) != getattr(args, k, KeyError)]:
         raise CheckpointError("--resume needs the checkpoint's arguments; these differ: " + ", ".join(
             f"{_flag(k)} (checkpoint {saved.get(k, 'absent')!r}, now {getattr(args, k, 'absent')!r})" for k in differ))
 
@@ -517,9 +512,8 @@ def check_checkpoints(path: str, args: Args | None = None) -> list:
 
 
 def load_checkpoints(path: str, template, args: Args | None = None):
-    """`path` and its sibling seeds' checkpoints (check_checkpoints) stacked on the template (jax.eval_shape of the
-    vmapped init): tensor names and shapes checked before any tensor is read (the buffer's may be absent: zeros), then
-    dtypes and finiteness (_finite). Returns (state, header of `path`, buffer_restored)."""
+    """`path` and its sibling seeds' checkpoints stacked on `template` (the vmapped init's eval_shape) -> (state, its
+    header, has_buffer); names and shapes checked before any tensor is read (no buffer: zeros), then dtypes, _finite."""
     found, script = check_checkpoints(path, args), os.path.basename(__file__)
     files = [safetensors.safe_open(file, "np") for file, _ in found]
     has_buffer = all(any(name.startswith(BUFFER) for name in f.keys()) for f in files)
@@ -601,9 +595,8 @@ def run(args: Args, env, eval_env=None, fns: TrainFns | None = None, started: fl
     csv_paths, ckpt_paths = ([os.path.join(d, name) for d in run_dirs] for name in ("metrics.csv", CHECKPOINT_FILE))
     if dropped := max(truncate_csv(path, start) for path in csv_paths):  # the stopped process's rows past it
         print(f"dropped {dropped} row(s) past global step {start:,} from metrics.csv")
-    # On resume, the event file's restart marker at start + 1 makes TensorBoard drop the old points past the checkpoint
     writers = [tensorboardX.SummaryWriter(d, purge_step=start + 1 if args.resume else None, flush_secs=5)
-               for d in run_dirs if args.tensorboard]
+               for d in run_dirs if args.tensorboard]  # on resume, TensorBoard drops the old points past start
     wandb = importlib.import_module("wandb") if args.track else None  # validate_args checked that it is installed
     trackers = [wandb.init(project=args.wandb_project_name, name=name, config=dataclasses.asdict(args), dir=d,
                            reinit="create_new") for name, d in zip(run_names, run_dirs) if args.track]

@@ -55,8 +55,7 @@ import tensorboardX
 import tyro
 
 import simba
-from g1_window_env import (EVAL_KEYS, EnvConfig, G1WindowEnv, batched, episode_metrics, episode_stats,
-                           evaluate_policy)
+from g1_window_env import EVAL_KEYS, EnvConfig, G1WindowEnv, batched, episode_metrics, episode_stats, evaluate_policy
 
 
 @dataclasses.dataclass
@@ -115,16 +114,13 @@ TARGET_NETWORKS = ("critic",)  # the networks with a Polyak target
 
 def init_params(key: jax.Array, args: Args, obs_size: int, action_size: int) -> dict:
     """SNQF's networks: actor v_theta and twin critic Q."""
-    critic_kind, actor_kind = NETWORKS[args.network]
+    (critic_kind, actor_kind), net = NETWORKS[args.network], dict(hidden=args.hidden, expansion=args.expansion)
     k_actor, k_critic = jax.random.split(key, 2)
-    net = dict(hidden=args.hidden, expansion=args.expansion)
     critic = simba.init_ensemble(k_critic, 2, obs_size + action_size, 1, num_blocks=args.critic_blocks,
                                  kind=critic_kind, **net)
-    return {
-        "actor": simba.init(k_actor, obs_size + action_size + 1, action_size, num_blocks=args.actor_blocks,
-                            kind=actor_kind, **net),
-        "critic": critic,
-    }
+    return {"actor": simba.init(k_actor, obs_size + action_size + 1, action_size, num_blocks=args.actor_blocks,
+                                kind=actor_kind, **net),
+            "critic": critic}
 
 
 def q_values(critic_params: dict, obs: jax.Array, action: jax.Array) -> jax.Array:
@@ -144,8 +140,7 @@ def flow_noise(key: jax.Array, shape) -> jax.Array:
 
 def flow_action(actor_params: dict, obs, a0, flow_steps: int, apply_fn: Callable = simba.apply) -> jax.Array:
     """Integrate da/dt = v_theta(t, s, a) from a^0 at t = 0 to t = 1 (midpoint rule), then tanh."""
-    dt = 1.0 / flow_steps
-    a = a0
+    dt, a = 1.0 / flow_steps, a0
     for k in range(flow_steps):  # unrolled: flow_steps is small and static
         t = jnp.full(a.shape[:-1], k * dt, a.dtype)
         a_mid = a + 0.5 * dt * velocity(actor_params, obs, a, t, apply_fn)
@@ -154,10 +149,8 @@ def flow_action(actor_params: dict, obs, a0, flow_steps: int, apply_fn: Callable
 
 
 def cfm_endpoint(action: jax.Array, cfm_target: str, eps: float) -> jax.Array:
-    """The flow's endpoint for a stored (squashed) buffer action; see the header."""
-    if cfm_target == "pretanh":
-        return jnp.arctanh(jnp.clip(action, -1.0 + eps, 1.0 - eps))
-    return action
+    """The flow's endpoint for a buffer action a (squashed): arctanh of a clipped to +-(1 - eps) ("pretanh") or a."""
+    return jnp.arctanh(jnp.clip(action, -1.0 + eps, 1.0 - eps)) if cfm_target == "pretanh" else action
 
 
 def cfm_interpolation(a: jax.Array, a0: jax.Array, t: jax.Array):
@@ -166,8 +159,7 @@ def cfm_interpolation(a: jax.Array, a0: jax.Array, t: jax.Array):
 
 
 def cfm_per_sample(actor_params: dict, obs, a, a0, t, reduction: str = "sum") -> jax.Array:
-    """||v_theta(t, s, a^t) - (a - a^0)||^2 over action dimensions, summed (the paper's norm) or averaged
-    (reduction "mean", the reference codes): (B,)."""
+    """||v_theta(t, s, a^t) - (a - a^0)||^2 over action dims: summed (the paper's norm) or averaged ("mean"): (B,)."""
     a_t, target_velocity = cfm_interpolation(a, a0, t)
     squared_error = jnp.square(velocity(actor_params, obs, a_t, t) - target_velocity)
     return jnp.mean(squared_error, -1) if reduction == "mean" else jnp.sum(squared_error, -1)
@@ -236,8 +228,7 @@ def buffer_add(buffer: Buffer, obs, action, reward, next_obs, terminated):
     capacity = buffer.reward.shape[0] - 1
     valid = (jnp.all(jnp.isfinite(obs), -1) & jnp.all(jnp.isfinite(action), -1) & jnp.isfinite(reward)
              & jnp.all(jnp.isfinite(next_obs), -1))
-    offset = jnp.cumsum(valid) - 1
-    idx = jnp.where(valid, (buffer.ptr + offset) % capacity, capacity)
+    idx = jnp.where(valid, (buffer.ptr + jnp.cumsum(valid) - 1) % capacity, capacity)  # ptr + rank among the valid
     n_valid = jnp.sum(valid).astype(jnp.int32)
     new = Buffer(buffer.obs.at[idx].set(obs), buffer.action.at[idx].set(action), buffer.reward.at[idx].set(reward),
                  buffer.next_obs.at[idx].set(next_obs), buffer.terminated.at[idx].set(terminated),
@@ -249,8 +240,7 @@ def buffer_sample(buffer: Buffer, key: jax.Array, batch_size: int, recent_fracti
                   recent_window: int = 2048) -> Batch:
     """int((1 - recent_fraction) batch_size) rows uniform among the filled ones, the rest among the newest
     min(recent_window, size) ones (the reference's int(0.8 B) and B - int(0.8 B): 204 and 52 of 256)."""
-    # static; + 1e-9 because e.g. (1 - 0.9) * 10 is 0.999... in floats
-    n_recent = batch_size - int((1.0 - recent_fraction) * batch_size + 1e-9)
+    n_recent = batch_size - int((1.0 - recent_fraction) * batch_size + 1e-9)  # + 1e-9: (1 - 0.9) * 10 is 0.999...
     if n_recent == 0:
         idx = jax.random.randint(key, (batch_size,), 0, buffer.size)
     else:
@@ -277,8 +267,7 @@ def adam_step(tx, learner: Learner, name: str, grads) -> Learner:
 
 
 def update(args: Args, tx, learner: Learner, batch: Batch, key: jax.Array, do_policy: jax.Array):
-    """Critic steps every call; actor and Polyak steps where do_policy (elsewhere policy_metrics are 0). Obs in
-    `batch` are normalised. Returns (learner, metrics, policy_metrics)."""
+    """Critic steps each call; actor and Polyak steps where do_policy (else policy_metrics are 0); obs normalised."""
     k_next, k_pi, k_cfm, k_t = jax.random.split(key, 4)
     low = functools.partial(simba.cast, dtype=jnp.dtype(args.compute_dtype))  # float32: the identity
     params, targets, shape = low(learner.params), low(learner.target_params), batch.action.shape
@@ -293,17 +282,13 @@ def update(args: Args, tx, learner: Learner, batch: Batch, key: jax.Array, do_po
             params["actor"], params["critic"], batch, flow_noise(k_pi, shape),
             flow_noise(k_cfm, shape), jax.random.uniform(k_t, batch.reward.shape), args)
         learner = adam_step(tx, learner, "actor", grads)
-        rate = args.target_update_rate
-        targets = {name: jax.tree.map(lambda target, online: (1.0 - rate) * target + rate * online,
-                                      learner.target_params[name], learner.params[name])
-                   for name in learner.target_params}
+        rate, online = args.target_update_rate, {name: learner.params[name] for name in learner.target_params}
+        targets = jax.tree.map(lambda target, new: (1.0 - rate) * target + rate * new, learner.target_params, online)
         return learner._replace(target_params=targets), {
             "losses/actor_loss": loss, "losses/cfm_loss": jnp.mean(aux["cfm"]), **weight_stats(aux["weights"])}
 
     def skip(learner):
-        shapes = jax.eval_shape(policy_step, learner)[1]
-        return learner, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
-
+        return learner, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(policy_step, learner)[1])
     learner, policy_metrics = jax.lax.cond(do_policy, policy_step, skip, learner)
     return learner, metrics, policy_metrics
 
@@ -347,17 +332,15 @@ def make_train(args: Args, env, eval_env=None) -> TrainFns:
 
     def init(key):
         k_params, k_env, k_state = jax.random.split(key, 3)
-        return RunnerState(
-            learner=init_learner(k_params), obs_norm=simba.rsnorm_init(obs_size),
-            buffer=buffer_init(args.buffer_size, obs_size, action_size),
-            env_state=jax.vmap(env.reset)(jax.random.split(k_env, num_envs)), key=k_state,
-            step=jnp.zeros((), jnp.int32), warmup_until=jnp.asarray(warmup_steps, jnp.int32))
+        return RunnerState(learner=init_learner(k_params), obs_norm=simba.rsnorm_init(obs_size),
+                           buffer=buffer_init(args.buffer_size, obs_size, action_size),
+                           env_state=jax.vmap(env.reset)(jax.random.split(k_env, num_envs)), key=k_state,
+                           step=jnp.zeros((), jnp.int32), warmup_until=jnp.asarray(warmup_steps, jnp.int32))
 
     def collect(state: RunnerState, key):
         """One batched env step (uniform-random actions in the warm-up) into the buffer; RSNorm updated."""
-        obs = state.env_state.obs
+        obs, (k_random, k_noise) = state.env_state.obs, jax.random.split(key)
         obs_norm = simba.rsnorm_update_finite(state.obs_norm, obs)
-        k_random, k_noise = jax.random.split(key)
         action = jnp.where(state.step < state.warmup_until,
                            jax.random.uniform(k_random, (num_envs, action_size), minval=-1.0, maxval=1.0),
                            flow_action(state.learner.params["actor"], normalize(obs_norm, obs),
@@ -384,20 +367,17 @@ def make_train(args: Args, env, eval_env=None) -> TrainFns:
         def iteration(state, i):
             key, k_collect = jax.random.split(state.key)
             state, stats = collect(state._replace(key=key), k_collect)
-            learner = state.learner
+            learner = state.learner  # put back after the warm-up's updates, once per iteration (one state.step for all)
             state, updates = jax.lax.scan(learn, state, i * args.updates_per_step + jnp.arange(args.updates_per_step))
-            # the warm-up's updates are undone once per iteration (state.step is the same for all of its updates)
             counted = state.step >= state.warmup_until  # then the buffer holds >= learning_starts transitions
             state = state._replace(learner=jax.tree.map(lambda new, old: jnp.where(counted, new, old),
                                                         state.learner, learner))
             return state, (stats, updates, counted)
-
         start = state.learner
         state, ((episodes, dropped), (metrics, policy_metrics, do_policy), counted) = jax.lax.scan(
             iteration, state, jnp.arange(args.steps_per_chunk))
-        counted = jnp.broadcast_to(counted[:, None], do_policy.shape)  # per update: (steps_per_chunk, updates_per_step)
-        losses = {**metrics, **policy_metrics}  # policy_metrics are zeros where not do_policy
-        nonfinite = {k: jnp.any(~jnp.isfinite(v) & counted) for k, v in losses.items()}
+        counted = jnp.broadcast_to(counted[:, None], do_policy.shape)  # per update (policy_metrics: 0 if not do_policy)
+        nonfinite = {k: jnp.any(~jnp.isfinite(v) & counted) for k, v in {**metrics, **policy_metrics}.items()}
         nonfinite |= {f"params/{k}": ~simba.all_finite(p) for k, p in state.learner.params.items()}
         undo = jnp.any(jnp.stack(list(nonfinite.values())))
         state = state._replace(learner=jax.tree.map(lambda old, new: jnp.where(undo, old, new), start, state.learner))
@@ -407,12 +387,10 @@ def make_train(args: Args, env, eval_env=None) -> TrainFns:
 
     def evaluate(state: RunnerState, key: jax.Array) -> dict:
         """num_eval_envs episodes with a^0 = 0 (--no-eval-deterministic: sampled a^0); see evaluate_policy."""
-        actor, obs_norm = state.learner.params["actor"], state.obs_norm
-
         def policy(obs, key):
             shape = obs.shape[:-1] + (action_size,)
             a0 = jnp.zeros(shape) if args.eval_deterministic else flow_noise(key, shape)
-            return flow_action(actor, normalize(obs_norm, obs), a0, args.flow_steps)
+            return flow_action(state.learner.params["actor"], normalize(state.obs_norm, obs), a0, args.flow_steps)
         return evaluate_policy(eval_env, policy, key, args.num_eval_envs, args.eval_max_steps)
 
     def train(key: jax.Array):
@@ -420,7 +398,6 @@ def make_train(args: Args, env, eval_env=None) -> TrainFns:
         k_init, k_eval = jax.random.split(key)
         state, (metrics, nonfinite) = jax.lax.scan(lambda s, _: chunk(s), init(k_init), None, length=num_chunks)
         return state, {**metrics, **evaluate(state, k_eval)}, nonfinite
-
     return TrainFns(init, chunk, evaluate, train, num_chunks, warmup_steps)
 
 
@@ -517,8 +494,7 @@ def save_checkpoints(paths: list, args: Args, state, run_names: list, global_ste
 
 
 def read_checkpoint(path: str) -> dict:
-    """The JSON header of one checkpoint of this script, checked; no tensor is read. Only safetensors files are read
-    (a pickle or an .npz of an older version is refused as any other file, by the header length it does not hold)."""
+    """The JSON header of one checkpoint (a safetensors file) of this script, checked; no tensor is read."""
     script = os.path.basename(__file__)
     try:
         with safetensors.safe_open(path, "np") as f:
@@ -543,9 +519,8 @@ def read_checkpoint(path: str) -> dict:
 
 def check_resume_args(args: Args, saved: dict) -> None:
     """Every field outside RESUMABLE_CHANGES must match the checkpoint's (one absent on either side differs)."""
-    differ = [k for k in {**saved, **vars(args)}
-              if k not in RESUMABLE_CHANGES and saved.get(k, KeyError) != getattr(args, k, KeyError)]
-    if differ:
+    if differ := [k for k in {**saved, **vars(args)}
+                  if k not in RESUMABLE_CHANGES and saved.get(k, KeyError) != getattr(args, k, KeyError)]:
         raise CheckpointError("--resume needs the checkpoint's arguments; these differ: " + ", ".join(
             f"{_flag(k)} (checkpoint {saved.get(k, 'absent')!r}, now {getattr(args, k, 'absent')!r})" for k in differ))
 
@@ -569,9 +544,8 @@ def check_checkpoints(path: str, args: Args | None = None) -> list:
 
 
 def load_checkpoints(path: str, template, args: Args | None = None):
-    """`path` and its sibling seeds' checkpoints (check_checkpoints) stacked on the template (jax.eval_shape of the
-    vmapped init): tensor names and shapes checked before any tensor is read (the buffer's may be absent: zeros), then
-    dtypes and finiteness (_finite). Returns (state, header of `path`, buffer_restored)."""
+    """`path` and its sibling seeds' checkpoints stacked on `template` (the vmapped init's eval_shape) -> (state, its
+    header, has_buffer); names and shapes checked before any tensor is read (no buffer: zeros), then dtypes, _finite."""
     found, script = check_checkpoints(path, args), os.path.basename(__file__)
     files = [safetensors.safe_open(file, "np") for file, _ in found]
     has_buffer = all(any(name.startswith(BUFFER) for name in f.keys()) for f in files)
@@ -653,9 +627,8 @@ def run(args: Args, env, eval_env=None, fns: TrainFns | None = None, started: fl
     csv_paths, ckpt_paths = ([os.path.join(d, name) for d in run_dirs] for name in ("metrics.csv", CHECKPOINT_FILE))
     if dropped := max(truncate_csv(path, start) for path in csv_paths):  # the stopped process's rows past it
         print(f"dropped {dropped} row(s) past global step {start:,} from metrics.csv")
-    # On resume, the event file's restart marker at start + 1 makes TensorBoard drop the old points past the checkpoint
     writers = [tensorboardX.SummaryWriter(d, purge_step=start + 1 if args.resume else None, flush_secs=5)
-               for d in run_dirs if args.tensorboard]
+               for d in run_dirs if args.tensorboard]  # on resume, TensorBoard drops the old points past start
     wandb = importlib.import_module("wandb") if args.track else None  # validate_args checked that it is installed
     trackers = [wandb.init(project=args.wandb_project_name, name=name, config=dataclasses.asdict(args), dir=d,
                            reinit="create_new") for name, d in zip(run_names, run_dirs) if args.track]
