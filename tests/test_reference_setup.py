@@ -4,6 +4,7 @@ reduction over action dims, 20 % of each minibatch from the newest transitions, 
 
 import re
 import shlex
+import subprocess
 import sys
 from pathlib import Path
 
@@ -172,12 +173,16 @@ def test_sac_log_std_clip_is_jaxrl_m_policy():
     np.testing.assert_allclose(np.asarray(log_pi)[keep], ref[keep], rtol=1e-4, atol=1e-3)
 
 
-def large_batch_lines(scripts: str, **env) -> list:
-    """benchmarks/large_batch.sh's commands for SCRIPTS (its DRY_RUN mode), one line each."""
-    import subprocess
+def large_batch_dry_run(scripts: str, **env) -> subprocess.CompletedProcess:
+    """benchmarks/large_batch.sh SCRIPTS in its DRY_RUN mode: the commands it would run, one line each, on stdout."""
     return subprocess.run(["bash", str(ROOT / "benchmarks" / "large_batch.sh"), "/tmp/unused", "1600", scripts],
-                          env={"PATH": "/usr/bin:/bin", "DRY_RUN": "1", **env}, capture_output=True, text=True,
-                          check=True).stdout.splitlines()
+                          env={"PATH": "/usr/bin:/bin", "DRY_RUN": "1", **env}, capture_output=True, text=True)
+
+
+def large_batch_lines(scripts: str, **env) -> list:
+    done = large_batch_dry_run(scripts, **env)
+    assert done.returncode == 0, done.stderr
+    return done.stdout.splitlines()
 
 
 def large_batch_commands(scripts: str) -> dict:
@@ -218,8 +223,6 @@ def test_large_batch_run_is_the_reference_bar_the_sampling():
 
 
 def test_large_batch_rejects_unknown_names():
-    import subprocess
     for scripts, message in (("ppo", "unknown script 'ppo'"), ("sac:u7", "unknown variant 'u7'")):
-        done = subprocess.run(["bash", str(ROOT / "benchmarks" / "large_batch.sh"), "/tmp/unused", "600", scripts],
-                              env={"DRY_RUN": "1", "PATH": "/usr/bin:/bin"}, capture_output=True, text=True)
+        done = large_batch_dry_run(scripts)
         assert done.returncode == 2 and message in done.stderr, (scripts, done)

@@ -477,10 +477,6 @@ def test_toy_checkpoint_and_resume(toy):
         sac.run(bad, toy["env"], fns=toy["fns"])
 
 
-def _seed(tree, i):
-    return jax.tree.map(lambda x: x[i], tree)
-
-
 def test_chunk_replays_rsnorm_and_acts_on_the_updated_statistics(toy):
     """Issues 41 and 42: a chunk from a trained state with a fresh RSNorm and first observations 100 + 50 s, replayed
     step by step from the buffer rows it wrote (tests/rsnorm_replay.py, the replay of flowrl.py's and snqf.py's
@@ -509,7 +505,7 @@ def test_nonfinite_update_undoes_the_chunk_of_that_seed_only(toy):
     assert set(nonfinite) == {k for k in metrics if k.startswith("losses/")} | {"params/actor", "params/critic",
                                                                                 "params/alpha"}
     assert np.isnan(metrics["losses/qf_loss"][0]) and np.isfinite(metrics["losses/qf_loss"][1])
-    _equal(_seed(new.learner, 0), _seed(state.learner, 0))
+    _equal(rsnorm_replay.seed(new.learner, 0), rsnorm_replay.seed(state.learner, 0))
     actor = [x.learner.params["actor"]["head"]["w"][1] for x in (new, state)]
     assert not np.array_equal(*actor)
     counts = [int(x.learner.opt_state["critic"][0].count[1]) for x in (new, state)]  # Adam's step count, seed 1
