@@ -474,6 +474,7 @@ def over_seeds(f):
         out = jax.vmap(f)(*jax.tree.map(lambda x, mapped: x if mapped else x[0], args, vmap_mapped(args)))
         return jax.tree.map(lambda x, mapped: x if mapped else jnp.broadcast_to(x, (n, *x.shape)), out,
                             vmap_mapped(out))
+    g.__name__ = g.__qualname__ = f.__name__  # the program's name in JAX's compile events: compile_report
     return g
 
 
@@ -489,6 +490,41 @@ def batched(fns, devices: int = 1):
             over_seeds(f), mesh=mesh, in_specs=jax.P("seeds"), out_specs=jax.P("seeds"), check_vma=False)
     donate = () if jax.default_backend() == "cpu" else (0,)  # donation saves a copy of the state on GPU
     return jax.jit(split(fns.init)), jax.jit(split(fns.chunk), donate_argnums=donate), jax.jit(split(fns.evaluate))
+
+
+_COMPILES: list = []  # (end time, event, seconds, program) of every compile step and compile-cache read since import
+jax.monitoring.register_event_duration_secs_listener(
+    lambda event, seconds, *_, fun_name="", **__: _COMPILES.append((time.time(), event, seconds, fun_name))
+    if event.startswith(("/jax/core/compile/", "/jax/compilation_cache/cache_retrieval")) else None)
+_COMPILE_STEPS = {"jaxpr_trace_duration": "trace", "jaxpr_to_mlir_module_duration": "lower",
+                  "backend_compile_duration": "XLA"}
+
+
+def compile_report(since: float, programs=("init", "chunk", "evaluate")) -> tuple[float, int, str]:
+    """JAX's compiles that ended after `since` (time.time()), for the scripts' start-up lines: (their seconds, the
+    programs the persistent cache served, 'chunk 180 s (trace 6 s, lower 4 s, XLA 170 s), ...' per program named in
+    `programs` and the others summed). Only jitted top-level programs count: a nested jit's tracing is inside its
+    caller's. A cache hit replaces XLA's compile by the read (JAX records the read inside the compile step)."""
+    steps, hit = {}, False
+    for end, event, seconds, name in _COMPILES:
+        if end < since:
+            continue
+        if event.endswith("cache_retrieval_time_sec"):
+            hit = True
+            continue
+        step = _COMPILE_STEPS.get(event.rsplit("/", 1)[-1])
+        if step == "XLA" and hit:
+            step, hit = "from the cache", False
+        if step:
+            parts = steps.setdefault(name[4:-1] if name.startswith("jit(") else name, {})
+            parts[step] = parts.get(step, 0.0) + seconds
+    top = {name: parts for name, parts in steps.items() if "lower" in parts}  # what was lowered: jitted top-level
+    seconds = {name: sum(parts.values()) for name, parts in top.items()}
+    named = [f"{name} {seconds[name]:.0f} s (" + ", ".join(f"{k} {v:.0f} s" for k, v in top[name].items()) + ")"
+             for name in programs if name in top]
+    rest = [name for name in top if name not in programs]
+    named += [f"{len(rest)} small program{'s' * (len(rest) > 1)} {sum(seconds[n] for n in rest):.0f} s"] if rest else []
+    return sum(seconds.values()), sum("from the cache" in parts for parts in top.values()), ", ".join(named)
 
 
 # ----------------------------------------------------------------------------------------------

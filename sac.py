@@ -56,7 +56,8 @@ import tensorboardX
 import tyro
 
 import simba
-from g1_window_env import EVAL_KEYS, EnvConfig, G1WindowEnv, batched, episode_metrics, episode_stats, evaluate_policy
+from g1_window_env import (EVAL_KEYS, EnvConfig, G1WindowEnv, batched, compile_report, episode_metrics, episode_stats,
+                           evaluate_policy)
 
 
 @dataclasses.dataclass
@@ -623,9 +624,6 @@ def run(args: Args, env, eval_env=None, fns: TrainFns | None = None, started: fl
     step, timed_steps, timed_seconds, code, last_good = start, 0, 0.0, 0, args.resume
     deadline, finished = started + (args.time_limit or math.inf), start >= args.total_timesteps  # (nothing to do)
     print("compiling the training chunk (a GPU: 1-3 minutes, seconds from a warm cache; a CPU: 3-10 minutes)")
-    compiles = []  # (event, seconds) of JAX's compile steps and compile-cache reads up to the first row
-    listener = lambda event, seconds, *_, **__: compiles.append((event, seconds))  # for the start-up line
-    jax.monitoring.register_event_duration_secs_listener(listener)
     t_first = time.time()
     while not finished:
         t0, before = time.time(), step
@@ -660,11 +658,11 @@ def run(args: Args, env, eval_env=None, fns: TrainFns | None = None, started: fl
               f"return {_nanmean(metrics['charts/episodic_return']):7.2f} | eval return "
               f"{_nanmean(evals[EVAL_KEYS[0]]):7.2f} | success {_nanmean(evals[EVAL_KEYS[2]]):4.0%}", flush=True)
         if "compile" not in startup:  # from `started` to the first row; compile: tracing, lowering and XLA's
-            startup["compile"] = sum(s for e, s in compiles if e.startswith("/jax/core/compile/"))
+            startup["compile"], hits, _ = compile_report(t_first)  # compile or cache read, after init
             startup["first chunk"] = time.time() - t_first - startup["compile"]
-            hits = sum(e == "/jax/compilation_cache/cache_retrieval_time_sec" for e, _ in compiles)  # one per hit
             print(f"start-up: first row after {time.time() - started:.0f} s (" + ", ".join(
                 f"{k} {v:.0f} s" for k, v in startup.items()) + f"; {hits} programs from the compile cache)")
+            print(f"start-up compiles: {compile_report(t_init)[2]}")  # init's included
         for i in np.flatnonzero(np.any(list(nonfinite.values()), 0)):
             print(f"error: non-finite {', '.join(k for k in sorted(nonfinite) if nonfinite[k][i])} in the chunk ending "
                   f"at global step {step:,} (seed {seeds[i]}); the chunk was undone, training stops here without "
@@ -673,7 +671,6 @@ def run(args: Args, env, eval_env=None, fns: TrainFns | None = None, started: fl
         if not code and (step >= next_ckpt or finished):
             save_checkpoints(ckpt_paths, args, state, run_names, step)
             last_good, next_ckpt = ckpt_paths[0], (step // args.checkpoint_every + 1) * args.checkpoint_every
-    jax.monitoring.unregister_event_duration_listener(listener)  # also when no chunk ran (nothing to do)
     for close in [w.close for w in writers] + [t.finish for t in trackers]:
         close()
     if not code and step < args.total_timesteps:

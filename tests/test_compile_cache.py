@@ -4,6 +4,7 @@ built or compiled. That a second run then loads its programs from the cache inst
 the real script by tests/test_flowrl.py's G1 smoke run, whose subprocesses set JAX_COMPILATION_CACHE_DIR."""
 
 import importlib
+import re
 import os
 import subprocess
 import sys
@@ -44,3 +45,45 @@ def test_the_cache_is_the_environment_variable_else_a_user_cache(name, tmp_path)
 def test_where_programs_are_cached_is_no_argument(name):
     mod = importlib.import_module(name)
     assert not hasattr(mod.Args(), "compile_cache") and "compile_cache" not in mod.RESUMABLE_CHANGES
+
+
+def test_compile_report_names_each_top_level_program_and_its_parts():
+    """The start-up line's per-program split (issue 42) from JAX's own compile events: a program jitted through
+    over_seeds carries its function's name; a jit nested inside it is part of its caller, not a program."""
+    import time
+
+    import jax
+    import jax.numpy as jnp
+
+    from g1_window_env import compile_report, over_seeds
+    inner = jax.jit(lambda x: x * 2.0)
+
+    def chunk(x):
+        return jnp.sin(inner(x)).sum()
+    since = time.time()
+    jax.jit(over_seeds(chunk))(jnp.ones((1, 8)))
+    seconds, hits, report = compile_report(since)
+    assert re.fullmatch(r"chunk \d+ s \(trace \d+ s, lower \d+ s, XLA \d+ s\)(, \d+ small programs? \d+ s)?", report)
+    assert hits == 0 and 0 < seconds < time.time() - since
+    assert compile_report(time.time()) == (0, 0, "")  # nothing compiled since
+
+
+def test_compile_report_counts_a_cache_read_instead_of_xla(monkeypatch):
+    """JAX records a persistent-cache read inside the compile step it replaces, so the read belongs to the next
+    compile step to end (the real order: tests/test_flowrl.py's resumed G1 run)."""
+    import g1_window_env
+    events = [(10.0, "/jax/core/compile/jaxpr_trace_duration", 1.0, "init"),
+              (11.0, "/jax/core/compile/jaxpr_to_mlir_module_duration", 2.0, "jit(init)"),
+              (12.0, "/jax/core/compile/backend_compile_duration", 30.0, "jit(init)"),
+              (13.0, "/jax/core/compile/jaxpr_trace_duration", 4.0, "chunk"),
+              (13.5, "/jax/core/compile/jaxpr_trace_duration", 0.5, "step"),  # nested: no lowering of its own
+              (14.0, "/jax/core/compile/jaxpr_to_mlir_module_duration", 3.0, "jit(chunk)"),
+              (15.0, "/jax/compilation_cache/cache_retrieval_time_sec", 0.8, ""),
+              (15.1, "/jax/core/compile/backend_compile_duration", 1.0, "jit(chunk)"),
+              (16.0, "/jax/core/compile/backend_compile_duration", 0.25, "jit(squeeze)"),
+              (16.0, "/jax/core/compile/jaxpr_to_mlir_module_duration", 0.25, "jit(squeeze)")]
+    monkeypatch.setattr(g1_window_env, "_COMPILES", events)
+    assert g1_window_env.compile_report(0.0) == (
+        41.5, 1, "init 33 s (trace 1 s, lower 2 s, XLA 30 s), chunk 8 s (trace 4 s, lower 3 s, from the cache 1 s), "
+                 "1 small program 0 s")
+    assert g1_window_env.compile_report(12.5)[:2] == (8.5, 1)  # init's steps ended before

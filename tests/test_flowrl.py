@@ -563,6 +563,9 @@ def test_g1_smoke_run_and_resume(tmp_path):
     startup = (r"\nstart-up: first row after \d+ s \(imports \d+ s, args \d+ s, env \d+ s, init \d+ s, compile \d+ s, "
                r"first chunk \d+ s; (\d+) programs from the compile cache\)\n")
     assert re.search(startup, first.stdout), first.stdout
+    # and one of each program compiled up to it, with its parts (g1_window_env.compile_report)
+    compiled_here = r"\nstart-up compiles: init \d+ s \(trace \d+ s, lower \d+ s, XLA \d+ s\), chunk \d+ s \(trace \d+ s, "
+    assert re.search(compiled_here + r"lower \d+ s, XLA \d+ s\)[^\n]*\n", first.stdout), first.stdout
     run_dirs = sorted((tmp_path / "runs").iterdir())
     assert [d.name.split("__")[:2] for d in run_dirs] == [["flowrl", "1"]]
     rows = {d: read_csv(d / "metrics.csv") for d in run_dirs}
@@ -596,3 +599,5 @@ def test_g1_smoke_run_and_resume(tmp_path):
         assert flowrl.read_checkpoint(str(d / CKPT))["global_step"] == 80
     assert big_programs() == compiled  # the resumed process compiled nothing new: all from the persistent cache
     assert int(re.search(startup, second.stdout)[1]) >= 1, second.stdout  # the chunk's program at least
+    from_cache = r"\nstart-up compiles: chunk \d+ s \(trace \d+ s, lower \d+ s, from the cache \d+ s\)"
+    assert re.search(from_cache, second.stdout), second.stdout  # no init: the checkpoint's state is loaded
