@@ -87,3 +87,35 @@ def test_compile_report_counts_a_cache_read_instead_of_xla(monkeypatch):
         41.5, 1, "init 33 s (trace 1 s, lower 2 s, XLA 30 s), chunk 8 s (trace 4 s, lower 3 s, from the cache 1 s), "
                  "1 small program 0 s")
     assert g1_window_env.compile_report(12.5)[:2] == (8.5, 1)  # init's steps ended before
+
+
+SMALL = dict(num_envs=4, updates_per_step=1, batch_size=16, steps_per_chunk=2, buffer_size=256, learning_starts=16,
+             total_timesteps=48, hidden=16, expansion=1, num_eval_envs=2, eval_max_steps=5, num_steps=2,
+             num_minibatches=2, update_epochs=1)
+
+
+@pytest.mark.parametrize("name", SCRIPTS)
+def test_another_seed_or_a_resumed_runs_fields_compile_the_same_programs(name):
+    """The persistent cache serves a run with another --seed, and a resumed run with other RESUMABLE_CHANGES, only if
+    neither enters the compiled programs as a constant (issue 42): init, chunk and evaluate lower to the same HLO."""
+    import dataclasses
+
+    import jax
+    import jax.numpy as jnp
+
+    from toy_env import ToyBandit
+    mod = importlib.import_module(name)
+    fields = {f.name for f in dataclasses.fields(mod.Args)}
+    base = mod.Args(**{k: v for k, v in SMALL.items() if k in fields})
+    other = dataclasses.replace(base, seed=7, exp_name="other", total_timesteps=4800, eval_every=24, time_limit=5.0,
+                                checkpoint_every=32, tensorboard=not base.tensorboard)
+    assert set(mod.RESUMABLE_CHANGES) >= {"total_timesteps", "eval_every", "checkpoint_every", "time_limit"}
+
+    def programs(args):
+        init, chunk, evaluate = mod.batched(mod.make_train(args, ToyBandit(), ToyBandit()), 1)
+        keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(args.seed, args.seed + args.num_seeds))
+        state = jax.eval_shape(init, keys)
+        return [f.lower(*a).as_text() for f, a in ((init, (keys,)), (chunk, (state,)), (evaluate, (state, keys)))]
+    first, second = programs(base), programs(other)
+    assert [len(p) > 1000 for p in first] == [True] * 3
+    assert first == second
