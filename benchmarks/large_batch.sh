@@ -8,6 +8,7 @@
 #
 #   bash benchmarks/large_batch.sh OUTDIR SECONDS [SCRIPTS]     # SCRIPTS: default "flowrl sac snqf"
 #   IMPL=warp bash benchmarks/large_batch.sh ...                 # MJX implementation: jax (default) or warp
+#   SEEDS=3 bash benchmarks/large_batch.sh ...                   # seeds 1..SEEDS in each process (default 2)
 #   bash benchmarks/large_batch.sh OUTDIR SECONDS "sac:u64 sac:lr1e3"   # SCRIPT:VARIANT, a variant's flags last
 #   DRY_RUN=1 bash benchmarks/large_batch.sh ...                 # print the commands, run nothing
 #
@@ -20,7 +21,7 @@
 set -u
 out=$1; seconds=$2; scripts=${3:-flowrl sac snqf}
 limit=$((seconds - 60))
-C="--seed 1 --num-seeds 2 --impl ${IMPL:-jax} --network plain --hidden 512 --recent-fraction 0.2 --no-obs-norm"
+C="--seed 1 --num-seeds ${SEEDS:-2} --impl ${IMPL:-jax} --network plain --hidden 512 --recent-fraction 0.2 --no-obs-norm"
 C="$C --num-envs 1024 --updates-per-step 16 --batch-size 16384 --compute-dtype bfloat16 --learning-starts 16384"
 C="$C --total-timesteps 2048000 --eval-every 256000 --checkpoint-every 256000 --no-save-buffer --time-limit $limit"
 FLOW="--cfm-reduction mean --cfm-target squashed --no-eval-deterministic"

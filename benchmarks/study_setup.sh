@@ -21,10 +21,11 @@ S="--batch-size 64 --learning-starts 10000 --network mlp --hidden 256 --log-std-
 P="--num-envs 16 --updates-per-step 16 --steps-per-chunk 64 --eval-every 25600 --checkpoint-every 51200"
 from() {  # with "resume": --resume the newest checkpoint of run $1 (seed 1's; its siblings are found from it)
   [ "$resume" = resume ] || return 0
-  c=$(ls -td runs/"$1"__1__*/checkpoint.npz 2>/dev/null | head -1)
+  c=$(ls -td runs/"$1"__1__*/checkpoint.safetensors 2>/dev/null | head -1)
   [ -n "$c" ] && echo "--resume $c"
 }
-bash "$(dirname "$0")/concurrent_runs.sh" "$seconds" "$out" \
-  "flowrl.py --seed 1 $R $F --exp-name study_flowrl_1env $(from study_flowrl_1env)" \
-  "flowrl.py --seed 1 $R $F $P --exp-name study_flowrl_16env $(from study_flowrl_16env)" \
-  "sac.py --seed 1 $R $S $P --exp-name study_sac_16env $(from study_sac_16env)"
+specs=("flowrl.py --seed 1 $R $F --exp-name study_flowrl_1env $(from study_flowrl_1env)"
+       "flowrl.py --seed 1 $R $F $P --exp-name study_flowrl_16env $(from study_flowrl_16env)"
+       "sac.py --seed 1 $R $S $P --exp-name study_sac_16env $(from study_sac_16env)")
+[ -n "${DRY_RUN:-}" ] && { printf "%s\n" "${specs[@]}"; exit 0; }  # the commands only (tests/test_reference_setup.py)
+bash "$(dirname "$0")/concurrent_runs.sh" "$seconds" "$out" "${specs[@]}"

@@ -2,6 +2,7 @@
 point where this project's defaults differ, and the flags behind them do what the reference codes do (CFM
 reduction over action dims, 20 % of each minibatch from the newest transitions, raw observations)."""
 
+import os
 import re
 import shlex
 import subprocess
@@ -220,9 +221,36 @@ def test_large_batch_run_is_the_reference_bar_the_sampling():
         assert changed == {"lb_flowrl_u64": {"updates_per_step", "batch_size"}, "lb_sac_u32": {
             "updates_per_step", "batch_size"}, "lb_snqf_lr1e3": {"learning_rate"}}.get(name, set()), (name, changed)
     assert all("--impl warp " in line for line in large_batch_lines("flowrl sac", IMPL="warp"))
+    assert all(" --num-seeds 3 " in line for line in large_batch_lines("flowrl sac:u64", SEEDS="3"))
 
 
 def test_large_batch_rejects_unknown_names():
     for scripts, message in (("ppo", "unknown script 'ppo'"), ("sac:u7", "unknown variant 'u7'")):
         done = large_batch_dry_run(scripts)
         assert done.returncode == 2 and message in done.stderr, (scripts, done)
+
+
+def test_study_setup_resumes_each_run_from_its_newest_checkpoint(tmp_path):
+    """benchmarks/study_setup.sh ... resume: each of its three runs continues from the newest checkpoint of its seed 1
+    (the scripts' CHECKPOINT_FILE) and a run with none starts afresh; without "resume" none resumes."""
+    for name, stamp in (("study_flowrl_1env", 5), ("study_flowrl_1env", 9), ("study_sac_16env", 7)):
+        ckpt = tmp_path / "runs" / f"{name}__1__{stamp}" / flowrl.CHECKPOINT_FILE
+        ckpt.parent.mkdir(parents=True)
+        ckpt.write_bytes(b"")
+        os.utime(ckpt, (stamp, stamp))  # the newest by modification time, as `ls -t` orders
+
+    def lines(*extra):
+        done = subprocess.run(["bash", str(ROOT / "benchmarks" / "study_setup.sh"), "/tmp/unused", "600", "2", *extra],
+                              env={"PATH": "/usr/bin:/bin", "DRY_RUN": "1"}, cwd=tmp_path, capture_output=True,
+                              text=True)
+        assert done.returncode == 0, done.stderr
+        return {shlex.split(line)[shlex.split(line).index("--exp-name") + 1]: line for line in done.stdout.splitlines()}
+    resumed = lines("resume")
+    assert resumed["study_flowrl_1env"].endswith(f" --resume runs/study_flowrl_1env__1__9/{flowrl.CHECKPOINT_FILE}")
+    assert resumed["study_sac_16env"].endswith(f" --resume runs/study_sac_16env__1__7/{flowrl.CHECKPOINT_FILE}")
+    assert "--resume" not in resumed["study_flowrl_16env"]
+    assert not any("--resume" in line for line in lines().values())
+    for line in resumed.values():  # and every command parses and validates
+        script, *argv = shlex.split(line)
+        mod = REFERENCE[script.removesuffix(".py")][0]
+        mod.validate_args(tyro.cli(mod.Args, args=argv))
