@@ -3,9 +3,10 @@ is set ("" turns the cache off), else at ~/.cache/flowrl-g1/jax, shared by the f
 built or compiled. That a second run then loads its programs from the cache instead of compiling them is checked on
 the real script by tests/test_flowrl.py's G1 smoke run, whose subprocesses set JAX_COMPILATION_CACHE_DIR."""
 
+import dataclasses
 import importlib
-import re
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -98,8 +99,6 @@ SMALL = dict(num_envs=4, updates_per_step=1, batch_size=16, steps_per_chunk=2, b
 def test_another_seed_or_a_resumed_runs_fields_compile_the_same_programs(name):
     """The persistent cache serves a run with another --seed, and a resumed run with other RESUMABLE_CHANGES, only if
     neither enters the compiled programs as a constant (issue 42): init, chunk and evaluate lower to the same HLO."""
-    import dataclasses
-
     import jax
     import jax.numpy as jnp
 
@@ -119,3 +118,20 @@ def test_another_seed_or_a_resumed_runs_fields_compile_the_same_programs(name):
     first, second = programs(base), programs(other)
     assert [len(p) > 1000 for p in first] == [True] * 3
     assert first == second
+
+
+def test_compile_threads_benchmark_compiles_the_three_programs_both_ways():
+    """benchmarks/compile_threads.py (issue 42's measurement of compiling side by side) on the toy env: each way
+    compiles init, chunk and evaluate and times each; all of them together take at least the longest."""
+    import importlib.util
+
+    import flowrl
+    from toy_env import ToyBandit
+    spec = importlib.util.spec_from_file_location("compile_threads", ROOT / "benchmarks" / "compile_threads.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    args = flowrl.Args(**{k: v for k, v in SMALL.items() if k in {f.name for f in dataclasses.fields(flowrl.Args)}})
+    for threaded in (False, True):
+        seconds = bench.compile_programs(flowrl, args, ToyBandit(), ToyBandit(), threaded)
+        assert sorted(seconds) == ["all", "chunk", "evaluate", "init"]
+        assert 0 < max(seconds[k] for k in ("init", "chunk", "evaluate")) <= seconds["all"]
