@@ -505,7 +505,7 @@ def compile_report(since: float, programs=("init", "chunk", "evaluate")) -> tupl
     programs the persistent cache served, 'chunk 180 s (trace 6 s, lower 4 s, XLA 170 s), ...' per program named in
     `programs` and the others summed). Only jitted top-level programs count: a nested jit's tracing is inside its
     caller's. A cache hit replaces XLA's compile by the read (JAX records the read inside the compile step)."""
-    steps, hit = {}, False
+    steps, lowered, hit = {}, {}, False
     for end, event, seconds, name in _COMPILES:
         if end < since:
             continue
@@ -518,12 +518,14 @@ def compile_report(since: float, programs=("init", "chunk", "evaluate")) -> tupl
         if step:
             parts = steps.setdefault(name[4:-1] if name.startswith("jit(") else name, {})
             parts[step] = parts.get(step, 0.0) + seconds
+            lowered[name] = lowered.get(name, 0) + (step == "lower")  # one per program (eager ops recur by name)
     top = {name: parts for name, parts in steps.items() if "lower" in parts}  # what was lowered: jitted top-level
     seconds = {name: sum(parts.values()) for name, parts in top.items()}
     named = [f"{name} {seconds[name]:.0f} s (" + ", ".join(f"{k} {v:.0f} s" for k, v in top[name].items()) + ")"
              for name in programs if name in top]
     rest = [name for name in top if name not in programs]
-    named += [f"{len(rest)} small program{'s' * (len(rest) > 1)} {sum(seconds[n] for n in rest):.0f} s"] if rest else []
+    n = sum(lowered[f"jit({name})"] for name in rest)
+    named += [f"{n} small program{'s' * (n > 1)} {sum(seconds[name] for name in rest):.0f} s"] if rest else []
     return sum(seconds.values()), sum("from the cache" in parts for parts in top.values()), ", ".join(named)
 
 

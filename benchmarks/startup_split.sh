@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Issue 42's start-up split (docs/BENCHMARKS.md 4.22-4.23): run SCRIPT at its defaults for one logged chunk, twice,
+# Issue 42's start-up split (docs/BENCHMARKS.md 4.22, 4.24): run SCRIPT at its defaults for one logged chunk, twice,
 # so the first run meets jax's persistent compile cache cold for this configuration and the second warm; each
 # log ends with the script's own `start-up: first row after ...` line and the process's wall time.
 #

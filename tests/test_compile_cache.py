@@ -81,13 +81,16 @@ def test_compile_report_counts_a_cache_read_instead_of_xla(monkeypatch):
               (14.0, "/jax/core/compile/jaxpr_to_mlir_module_duration", 3.0, "jit(chunk)"),
               (15.0, "/jax/compilation_cache/cache_retrieval_time_sec", 0.8, ""),
               (15.1, "/jax/core/compile/backend_compile_duration", 1.0, "jit(chunk)"),
+              (16.0, "/jax/core/compile/jaxpr_to_mlir_module_duration", 0.25, "jit(squeeze)"),
               (16.0, "/jax/core/compile/backend_compile_duration", 0.25, "jit(squeeze)"),
-              (16.0, "/jax/core/compile/jaxpr_to_mlir_module_duration", 0.25, "jit(squeeze)")]
+              (17.0, "/jax/core/compile/jaxpr_to_mlir_module_duration", 0.25, "jit(squeeze)"),  # another shape
+              (17.0, "/jax/core/compile/backend_compile_duration", 0.25, "jit(squeeze)")]
     monkeypatch.setattr(g1_window_env, "_COMPILES", events)
     assert g1_window_env.compile_report(0.0) == (
-        41.5, 1, "init 33 s (trace 1 s, lower 2 s, XLA 30 s), chunk 8 s (trace 4 s, lower 3 s, from the cache 1 s), "
-                 "1 small program 0 s")
-    assert g1_window_env.compile_report(12.5)[:2] == (8.5, 1)  # init's steps ended before
+        42.0, 1, "init 33 s (trace 1 s, lower 2 s, XLA 30 s), chunk 8 s (trace 4 s, lower 3 s, from the cache 1 s), "
+                 "2 small programs 1 s")
+    assert g1_window_env.compile_report(12.5)[:2] == (9.0, 1)  # init's steps ended before
+    assert g1_window_env.compile_report(16.5)[1:] == (0, "1 small program 0 s")
 
 
 SMALL = dict(num_envs=4, updates_per_step=1, batch_size=16, steps_per_chunk=2, buffer_size=256, learning_starts=16,
