@@ -13,8 +13,9 @@
 #   DRY_RUN=1 bash benchmarks/large_batch.sh ...                 # print the commands, run nothing
 #
 # Variants (docs/BENCHMARKS.md 4.21's next step, at the same 256 sampled uses per transition): u64 makes 4x the
-# gradient steps (64 updates of batch 4,096 per batched step), u32 2x (32 of 8,192), lr1e3 keeps the sampling and
-# raises the learning rate to 1e-3. Their runs are named lb_<script>_<variant>.
+# gradient steps (64 updates of batch 4,096 per batched step; measured in 4.23), u128 8x (128 of 2,048), u32 2x
+# (32 of 8,192), lr1e3 keeps the sampling and raises the learning rate to 1e-3. Their runs are named
+# lb_<script>_<variant>.
 #
 # Every process stops cleanly at --time-limit (SECONDS - 60, counted from its start) with its last evaluation and
 # checkpoint, or at 2,048,000 env steps. Logs and CSVs land in OUTDIR (benchmarks/concurrent_runs.sh).
@@ -27,7 +28,7 @@ C="$C --total-timesteps 2048000 --eval-every 256000 --checkpoint-every 256000 --
 FLOW="--cfm-reduction mean --cfm-target squashed --no-eval-deterministic"
 declare -A extra=([flowrl]="$FLOW" [snqf]="$FLOW" [sac]="--init-alpha 0.01 --target-entropy -18.5")
 declare -A variant=([u64]="--updates-per-step 64 --batch-size 4096" [u32]="--updates-per-step 32 --batch-size 8192"
-                    [lr1e3]="--learning-rate 1e-3")
+                    [u128]="--updates-per-step 128 --batch-size 2048" [lr1e3]="--learning-rate 1e-3")
 specs=()
 for entry in $scripts; do
   s=${entry%%:*}; v=${entry#"$s"}; v=${v#:}
