@@ -60,7 +60,8 @@ def main(argv: list) -> None:
     jax.config.update("jax_enable_compilation_cache", False)
     env = G1WindowEnv(EnvConfig(impl=args.impl), num_envs=args.num_envs * args.num_seeds)
     eval_env = G1WindowEnv(EnvConfig(impl=args.impl), num_envs=args.num_eval_envs * args.num_seeds)
-    print(f"{name}.py {' '.join(argv[1:])}; {jax.devices()[0].device_kind}, {os.cpu_count()} CPUs, jax {jax.__version__}")
+    print(f"{name}.py {' '.join(argv[1:])}; {jax.devices()[0].device_kind}, {os.cpu_count()} CPUs, "
+          f"jax {jax.__version__}")
     for rep in range(reps):
         for threaded in (False, True):
             s = compile_programs(mod, args, env, eval_env, threaded)

@@ -22,7 +22,8 @@
 set -u
 out=$1; seconds=$2; scripts=${3:-flowrl sac snqf}
 limit=$((seconds - 60))
-C="--seed 1 --num-seeds ${SEEDS:-2} --impl ${IMPL:-jax} --network plain --hidden 512 --recent-fraction 0.2 --no-obs-norm"
+C="--seed 1 --num-seeds ${SEEDS:-2} --impl ${IMPL:-jax}"
+C="$C --network plain --hidden 512 --recent-fraction 0.2 --no-obs-norm"
 C="$C --num-envs 1024 --updates-per-step 16 --batch-size 16384 --compute-dtype bfloat16 --learning-starts 16384"
 C="$C --total-timesteps 2048000 --eval-every 256000 --checkpoint-every 256000 --no-save-buffer --time-limit $limit"
 FLOW="--cfm-reduction mean --cfm-target squashed --no-eval-deterministic"

@@ -564,8 +564,9 @@ def test_g1_smoke_run_and_resume(tmp_path):
                r"first chunk \d+ s; (\d+) programs from the compile cache\)\n")
     assert re.search(startup, first.stdout), first.stdout
     # and one of each program compiled up to it, with its parts (g1_window_env.compile_report)
-    compiled_here = r"\nstart-up compiles: init \d+ s \(trace \d+ s, lower \d+ s, XLA \d+ s\), chunk \d+ s \(trace \d+ s, "
-    assert re.search(compiled_here + r"lower \d+ s, XLA \d+ s\)[^\n]*\n", first.stdout), first.stdout
+    compiled_here = (r"\nstart-up compiles: init \d+ s \(trace \d+ s, lower \d+ s, XLA \d+ s\), "
+                     r"chunk \d+ s \(trace \d+ s, lower \d+ s, XLA \d+ s\)[^\n]*\n")
+    assert re.search(compiled_here, first.stdout), first.stdout
     run_dirs = sorted((tmp_path / "runs").iterdir())
     assert [d.name.split("__")[:2] for d in run_dirs] == [["flowrl", "1"]]
     rows = {d: read_csv(d / "metrics.csv") for d in run_dirs}

@@ -202,7 +202,8 @@ def test_large_batch_run_is_the_reference_bar_the_sampling():
     """Issue 20's large-batch run (docs/BENCHMARKS.md 4.21): the reference choices on every point but the sampling,
     256 sampled uses per transition as in the study, and each variant changes only what its name says."""
     runs = large_batch_commands("flowrl sac snqf flowrl:u64 sac:u32 snqf:lr1e3 sac:u128")
-    assert sorted(runs) == ["lb_flowrl", "lb_flowrl_u64", "lb_sac", "lb_sac_u128", "lb_sac_u32", "lb_snqf", "lb_snqf_lr1e3"]
+    assert sorted(runs) == ["lb_flowrl", "lb_flowrl_u64", "lb_sac", "lb_sac_u128", "lb_sac_u32", "lb_snqf",
+                            "lb_snqf_lr1e3"]
     sampling = {"num_envs", "updates_per_step", "batch_size", "learning_starts", "eval_deterministic"}
     for name in ("lb_flowrl", "lb_snqf"):
         mod, args = runs[name]
