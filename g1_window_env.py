@@ -516,15 +516,16 @@ def compile_report(since: float, programs=("init", "chunk", "evaluate")) -> tupl
         if step == "XLA" and hit:
             step, hit = "from the cache", False
         if step:
-            parts = steps.setdefault(name[4:-1] if name.startswith("jit(") else name, {})
+            name = name[4:-1] if name.startswith("jit(") else name
+            parts = steps.setdefault(name, {})
             parts[step] = parts.get(step, 0.0) + seconds
             lowered[name] = lowered.get(name, 0) + (step == "lower")  # one per program (eager ops recur by name)
-    top = {name: parts for name, parts in steps.items() if "lower" in parts}  # what was lowered: jitted top-level
+    top = {name: parts for name, parts in steps.items() if lowered[name]}  # what was lowered: jitted top-level
     seconds = {name: sum(parts.values()) for name, parts in top.items()}
     named = [f"{name} {seconds[name]:.0f} s (" + ", ".join(f"{k} {v:.0f} s" for k, v in top[name].items()) + ")"
              for name in programs if name in top]
     rest = [name for name in top if name not in programs]
-    n = sum(lowered[f"jit({name})"] for name in rest)
+    n = sum(lowered[name] for name in rest)
     named += [f"{n} small program{'s' * (n > 1)} {sum(seconds[name] for name in rest):.0f} s"] if rest else []
     return sum(seconds.values()), sum("from the cache" in parts for parts in top.values()), ", ".join(named)
 

@@ -98,6 +98,12 @@ SMALL = dict(num_envs=4, updates_per_step=1, batch_size=16, steps_per_chunk=2, b
              num_minibatches=2, update_epochs=1)
 
 
+def small_args(mod):
+    """mod.Args with the fields of SMALL it has: a toy-sized run of any of the four scripts."""
+    fields = {f.name for f in dataclasses.fields(mod.Args)}
+    return mod.Args(**{k: v for k, v in SMALL.items() if k in fields})
+
+
 @pytest.mark.parametrize("name", SCRIPTS)
 def test_another_seed_or_a_resumed_runs_fields_compile_the_same_programs(name):
     """The persistent cache serves a run with another --seed, and a resumed run with other RESUMABLE_CHANGES, only if
@@ -107,8 +113,7 @@ def test_another_seed_or_a_resumed_runs_fields_compile_the_same_programs(name):
 
     from toy_env import ToyBandit
     mod = importlib.import_module(name)
-    fields = {f.name for f in dataclasses.fields(mod.Args)}
-    base = mod.Args(**{k: v for k, v in SMALL.items() if k in fields})
+    base = small_args(mod)
     other = dataclasses.replace(base, seed=7, exp_name="other", total_timesteps=4800, eval_every=24, time_limit=5.0,
                                 checkpoint_every=32, tensorboard=not base.tensorboard)
     assert set(mod.RESUMABLE_CHANGES) >= {"total_timesteps", "eval_every", "checkpoint_every", "time_limit"}
@@ -134,7 +139,6 @@ def test_compile_threads_benchmark_compiles_the_three_programs_both_ways():
     spec = importlib.util.spec_from_file_location("compile_threads", ROOT / "benchmarks" / "compile_threads.py")
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
-    args = flowrl.Args(**{k: v for k, v in SMALL.items() if k in {f.name for f in dataclasses.fields(flowrl.Args)}})
-    seconds = bench.compile_programs(flowrl, args, ToyBandit(), ToyBandit(), threaded=True)
+    seconds = bench.compile_programs(flowrl, small_args(flowrl), ToyBandit(), ToyBandit(), threaded=True)
     assert sorted(seconds) == ["all", "chunk", "evaluate", "init"]
     assert 0 < max(seconds[k] for k in ("init", "chunk", "evaluate")) <= seconds["all"]
