@@ -635,7 +635,7 @@ def run(args: Args, env, eval_env=None, fns: TrainFns | None = None, started: fl
                            reinit="create_new") for name, d in zip(run_names, run_dirs) if args.track]
     next_eval, next_ckpt = ((start // n + 1) * n for n in (args.eval_every, args.checkpoint_every))
     evals = {k: np.full(args.num_seeds, np.nan) for k in EVAL_KEYS}
-    step, timed_steps, timed_seconds, code, last_good = start, 0, 0.0, 0, args.resume
+    step, timed_steps, timed_seconds, code, last_good, first_eval = start, 0, 0.0, 0, args.resume, True
     deadline, finished = started + (args.time_limit or math.inf), start >= args.total_timesteps  # (nothing to do)
     print("compiling the training chunk (a GPU: 1-3 minutes, seconds from a warm cache; a CPU: 3-10 minutes)")
     t_first = time.time()
@@ -648,10 +648,14 @@ def run(args: Args, env, eval_env=None, fns: TrainFns | None = None, started: fl
         metrics["charts/SPS"] = np.full(args.num_seeds, sps := timed_steps / timed_seconds if timed_seconds else np.nan)
         finished = step >= args.total_timesteps or time.time() >= deadline
         if evaluated := step >= next_eval or finished:
+            t_eval = time.time()
             eval_keys = jax.vmap(jax.random.fold_in)(jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds + 10**6)),
                                                      jnp.full(args.num_seeds, step, jnp.uint32))
             evals = jax.device_get(evaluate(state, eval_keys))
             next_eval = (step // args.eval_every + 1) * args.eval_every
+            if first_eval:  # its program compiles (or comes from the cache) here, not in the start-up
+                print(f"first evaluation after {time.time() - t_eval:.0f} s: {compile_report(t_eval)[2]}")
+                first_eval = False
         columns = ["global_step", "wall_time"] + sorted(metrics) + list(EVAL_KEYS)  # of metrics.csv
         metrics |= {k: v if evaluated else np.full(args.num_seeds, np.nan) for k, v in evals.items()}
         wall_time = time.time()

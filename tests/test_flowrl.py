@@ -567,6 +567,9 @@ def test_g1_smoke_run_and_resume(tmp_path):
     compiled_here = (r"\nstart-up compiles: init \d+ s \(trace \d+ s, lower \d+ s, XLA \d+ s\), "
                      r"chunk \d+ s \(trace \d+ s, lower \d+ s, XLA \d+ s\)[^\n]*\n")
     assert re.search(compiled_here, first.stdout), first.stdout
+    # and, at the first evaluation, its program's compile (it first runs there, not in the start-up)
+    first_eval = r"\nfirst evaluation after \d+ s: evaluate \d+ s \(trace \d+ s, lower \d+ s, {} \d+ s\)"
+    assert re.search(first_eval.format("XLA"), first.stdout), first.stdout
     run_dirs = sorted((tmp_path / "runs").iterdir())
     assert [d.name.split("__")[:2] for d in run_dirs] == [["flowrl", "1"]]
     rows = {d: read_csv(d / "metrics.csv") for d in run_dirs}
@@ -602,3 +605,4 @@ def test_g1_smoke_run_and_resume(tmp_path):
     assert int(re.search(startup, second.stdout)[1]) >= 1, second.stdout  # the chunk's program at least
     from_cache = r"\nstart-up compiles: chunk \d+ s \(trace \d+ s, lower \d+ s, from the cache \d+ s\)"
     assert re.search(from_cache, second.stdout), second.stdout  # no init: the checkpoint's state is loaded
+    assert re.search(first_eval.format("from the cache"), second.stdout), second.stdout
