@@ -7,6 +7,7 @@
 # continued by a second call:
 #
 #   bash benchmarks/study_setup.sh OUTDIR SECONDS [SEEDS] [resume]
+#   RUNS="study_flowrl_16env study_sac_16env" bash benchmarks/study_setup.sh ...   # only these runs (--exp-name)
 #
 # The study's setup costs about one gradient update per env step, so 2M env steps take hours on any GPU; run
 # it as far as a budget allows. A 500k buffer (the study's is 1M) keeps checkpoints with their buffer small and
@@ -27,5 +28,15 @@ from() {  # with "resume": --resume the newest checkpoint of run $1 (seed 1's; i
 specs=("flowrl.py --seed 1 $R $F --exp-name study_flowrl_1env $(from study_flowrl_1env)"
        "flowrl.py --seed 1 $R $F $P --exp-name study_flowrl_16env $(from study_flowrl_16env)"
        "sac.py --seed 1 $R $S $P --exp-name study_sac_16env $(from study_sac_16env)")
+if [ -n "${RUNS:-}" ]; then  # keep the runs named in RUNS, in their order here
+  kept=(); for spec in "${specs[@]}"; do
+    name=${spec##*--exp-name }; name=${name%% *}
+    [[ " $RUNS " == *" $name "* ]] && kept+=("$spec")
+  done
+  for name in $RUNS; do
+    [[ " ${specs[*]} " == *"--exp-name $name "* ]] || { echo "study_setup.sh: no run named '$name'" >&2; exit 2; }
+  done
+  specs=("${kept[@]}")
+fi
 [ -n "${DRY_RUN:-}" ] && { printf "%s\n" "${specs[@]}"; exit 0; }  # the commands only (tests/test_reference_setup.py)
 bash "$(dirname "$0")/concurrent_runs.sh" "$seconds" "$out" "${specs[@]}"

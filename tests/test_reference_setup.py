@@ -256,3 +256,12 @@ def test_study_setup_resumes_each_run_from_its_newest_checkpoint(tmp_path):
         script, *argv = shlex.split(line)
         mod = REFERENCE[script.removesuffix(".py")][0]
         mod.validate_args(tyro.cli(mod.Args, args=argv))
+    # RUNS keeps only the runs it names (by --exp-name), resumed as before; a name of no run is refused
+    env = {"PATH": "/usr/bin:/bin", "DRY_RUN": "1", "RUNS": "study_sac_16env study_flowrl_16env"}
+    done = subprocess.run(["bash", str(ROOT / "benchmarks" / "study_setup.sh"), "/tmp/unused", "600", "2", "resume"],
+                          env=env, cwd=tmp_path, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.splitlines() == [resumed["study_flowrl_16env"], resumed["study_sac_16env"]]
+    done = subprocess.run(["bash", str(ROOT / "benchmarks" / "study_setup.sh"), "/tmp/unused", "600"],
+                          env={**env, "RUNS": "study_flowrl_16env study_flowrl"}, capture_output=True, text=True)
+    assert done.returncode == 2 and "no run named 'study_flowrl'" in done.stderr, done.stderr
