@@ -8,6 +8,7 @@
 #
 #   bash benchmarks/study_setup.sh OUTDIR SECONDS [SEEDS] [resume]
 #   RUNS="study_flowrl_16env study_sac_16env" bash benchmarks/study_setup.sh ...   # only these runs (--exp-name)
+#   EXTRA="--no-save-buffer" bash benchmarks/study_setup.sh ...    # flags added to every run (last, so they win)
 #
 # The study's setup costs about one gradient update per env step, so 2M env steps take hours on any GPU; run
 # it as far as a budget allows. A 500k buffer (the study's is 1M) keeps checkpoints with their buffer small and
@@ -25,9 +26,10 @@ from() {  # with "resume": --resume the newest checkpoint of run $1 (seed 1's; i
   c=$(ls -td runs/"$1"__1__*/checkpoint.safetensors 2>/dev/null | head -1)
   [ -n "$c" ] && echo "--resume $c"
 }
-specs=("flowrl.py --seed 1 $R $F --exp-name study_flowrl_1env $(from study_flowrl_1env)"
-       "flowrl.py --seed 1 $R $F $P --exp-name study_flowrl_16env $(from study_flowrl_16env)"
-       "sac.py --seed 1 $R $S $P --exp-name study_sac_16env $(from study_sac_16env)")
+X=${EXTRA:-}
+specs=("flowrl.py --seed 1 $R $F $X --exp-name study_flowrl_1env $(from study_flowrl_1env)"
+       "flowrl.py --seed 1 $R $F $P $X --exp-name study_flowrl_16env $(from study_flowrl_16env)"
+       "sac.py --seed 1 $R $S $P $X --exp-name study_sac_16env $(from study_sac_16env)")
 if [ -n "${RUNS:-}" ]; then  # keep the runs named in RUNS, in their order here
   kept=(); for spec in "${specs[@]}"; do
     name=${spec##*--exp-name }; name=${name%% *}

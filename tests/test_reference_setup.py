@@ -265,3 +265,13 @@ def test_study_setup_resumes_each_run_from_its_newest_checkpoint(tmp_path):
     done = subprocess.run(["bash", str(ROOT / "benchmarks" / "study_setup.sh"), "/tmp/unused", "600"],
                           env={**env, "RUNS": "study_flowrl_16env study_flowrl"}, capture_output=True, text=True)
     assert done.returncode == 2 and "no run named 'study_flowrl'" in done.stderr, done.stderr
+    # EXTRA's flags come after each run's own, so they win (tyro: the last of a repeated flag)
+    done = subprocess.run(["bash", str(ROOT / "benchmarks" / "study_setup.sh"), "/tmp/unused", "600", "2"],
+                          env={**env, "EXTRA": "--no-save-buffer --checkpoint-every 512000"}, capture_output=True,
+                          text=True)
+    assert done.returncode == 0, done.stderr
+    for line in done.stdout.splitlines():
+        script, *argv = shlex.split(line)
+        mod = REFERENCE[script.removesuffix(".py")][0]
+        parsed = tyro.cli(mod.Args, args=argv)
+        assert (parsed.save_buffer, parsed.checkpoint_every, parsed.num_envs) == (False, 512000, 16)
