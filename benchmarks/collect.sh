@@ -2,8 +2,8 @@
 # Collect what a background benchmarks/large_batch.sh (or concurrent_runs.sh, study_setup.sh) has written so far, for
 # a device call: until its processes end or SECONDS pass, copy OUTDIR's logs and gpu.csv and every run's metrics.csv
 # (as <run>.csv) to DEST ($OUT on the device machine) every EVERY seconds (default 60) and once at the end, then
-# print each log's last lines. Copying as it goes means a call cut short (its time limit, the session's device time
-# running out, a machine taken back mid-call) still returns the latest copies.
+# print each log's last lines. Copying as it goes means a call cut short by its time limit (the call's own, or less
+# where the session's device time runs out) still returns the latest copies: what was under $OUT comes back.
 #
 #   setsid nohup bash benchmarks/large_batch.sh /tmp/lb 900 flowrl > /tmp/lb.log 2>&1 < /dev/null &   # first call
 #   bash benchmarks/collect.sh /tmp/lb "$OUT" 560 [EVERY]                                               # each call
