@@ -186,13 +186,18 @@ def large_batch_lines(scripts: str, **env) -> list:
     return done.stdout.splitlines()
 
 
+def parse_command(line: str):
+    """(module, Args) of one printed command line `script.py FLAGS...`, parsed as the script's tyro CLI would."""
+    script, *argv = shlex.split(line)
+    mod = REFERENCE[script.removesuffix(".py")][0]
+    return mod, tyro.cli(mod.Args, args=argv)
+
+
 def large_batch_commands(scripts: str) -> dict:
     """The same commands parsed and validated (impl 'jax': Warp is not installed here), {exp_name: (module, Args)}."""
     commands = {}
     for line in large_batch_lines(scripts):
-        script, *argv = shlex.split(line)
-        mod = REFERENCE[script.removesuffix(".py")][0]
-        args = tyro.cli(mod.Args, args=argv)
+        mod, args = parse_command(line)
         mod.validate_args(args)
         commands[args.exp_name] = (mod, args)
     return commands
@@ -241,37 +246,32 @@ def test_study_setup_resumes_each_run_from_its_newest_checkpoint(tmp_path):
         ckpt.write_bytes(b"")
         os.utime(ckpt, (stamp, stamp))  # the newest by modification time, as `ls -t` orders
 
-    def lines(*extra):
-        done = subprocess.run(["bash", str(ROOT / "benchmarks" / "study_setup.sh"), "/tmp/unused", "600", "2", *extra],
-                              env={"PATH": "/usr/bin:/bin", "DRY_RUN": "1"}, cwd=tmp_path, capture_output=True,
-                              text=True)
+    def dry_run(*extra, **env):
+        return subprocess.run(["bash", str(ROOT / "benchmarks" / "study_setup.sh"), "/tmp/unused", "600", "2", *extra],
+                              env={"PATH": "/usr/bin:/bin", "DRY_RUN": "1", **env}, cwd=tmp_path,
+                              capture_output=True, text=True)
+
+    def lines(*extra, **env):
+        done = dry_run(*extra, **env)
         assert done.returncode == 0, done.stderr
-        return {shlex.split(line)[shlex.split(line).index("--exp-name") + 1]: line for line in done.stdout.splitlines()}
-    resumed = lines("resume")
+        return done.stdout.splitlines()
+
+    resumed = {parse_command(line)[1].exp_name: line for line in lines("resume")}
     assert resumed["study_flowrl_1env"].endswith(f" --resume runs/study_flowrl_1env__1__9/{flowrl.CHECKPOINT_FILE}")
     assert resumed["study_sac_16env"].endswith(f" --resume runs/study_sac_16env__1__7/{flowrl.CHECKPOINT_FILE}")
     assert "--resume" not in resumed["study_flowrl_16env"]
-    assert not any("--resume" in line for line in lines().values())
+    assert not any("--resume" in line for line in lines())
     for line in resumed.values():  # and every command parses and validates
-        script, *argv = shlex.split(line)
-        mod = REFERENCE[script.removesuffix(".py")][0]
-        mod.validate_args(tyro.cli(mod.Args, args=argv))
+        mod, args = parse_command(line)
+        mod.validate_args(args)
     # RUNS keeps only the runs it names (by --exp-name), resumed as before; a name of no run is refused
-    env = {"PATH": "/usr/bin:/bin", "DRY_RUN": "1", "RUNS": "study_sac_16env study_flowrl_16env"}
-    done = subprocess.run(["bash", str(ROOT / "benchmarks" / "study_setup.sh"), "/tmp/unused", "600", "2", "resume"],
-                          env=env, cwd=tmp_path, capture_output=True, text=True)
-    assert done.returncode == 0, done.stderr
-    assert done.stdout.splitlines() == [resumed["study_flowrl_16env"], resumed["study_sac_16env"]]
-    done = subprocess.run(["bash", str(ROOT / "benchmarks" / "study_setup.sh"), "/tmp/unused", "600"],
-                          env={**env, "RUNS": "study_flowrl_16env study_flowrl"}, capture_output=True, text=True)
+    runs = "study_sac_16env study_flowrl_16env"
+    assert lines("resume", RUNS=runs) == [resumed["study_flowrl_16env"], resumed["study_sac_16env"]]
+    done = dry_run(RUNS="study_flowrl_16env study_flowrl")
     assert done.returncode == 2 and "no run named 'study_flowrl'" in done.stderr, done.stderr
     # EXTRA's flags come after each run's own, so they win (tyro: the last of a repeated flag)
-    done = subprocess.run(["bash", str(ROOT / "benchmarks" / "study_setup.sh"), "/tmp/unused", "600", "2"],
-                          env={**env, "EXTRA": "--no-save-buffer --checkpoint-every 512000"}, capture_output=True,
-                          text=True)
-    assert done.returncode == 0, done.stderr
-    for line in done.stdout.splitlines():
-        script, *argv = shlex.split(line)
-        mod = REFERENCE[script.removesuffix(".py")][0]
-        parsed = tyro.cli(mod.Args, args=argv)
+    extra = lines(RUNS=runs, EXTRA="--no-save-buffer --checkpoint-every 512000")
+    assert len(extra) == 2
+    for line in extra:
+        parsed = parse_command(line)[1]
         assert (parsed.save_buffer, parsed.checkpoint_every, parsed.num_envs) == (False, 512000, 16)
