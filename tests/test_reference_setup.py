@@ -206,9 +206,10 @@ def large_batch_commands(scripts: str) -> dict:
 def test_large_batch_run_is_the_reference_bar_the_sampling():
     """Issue 20's large-batch run (docs/BENCHMARKS.md 4.21): the reference choices on every point but the sampling,
     256 sampled uses per transition as in the study, and each variant changes only what its name says."""
-    runs = large_batch_commands("flowrl sac snqf flowrl:u64 sac:u32 snqf:lr1e3 sac:u128")
-    assert sorted(runs) == ["lb_flowrl", "lb_flowrl_u64", "lb_sac", "lb_sac_u128", "lb_sac_u32", "lb_snqf",
-                            "lb_snqf_lr1e3"]
+    runs = large_batch_commands("flowrl sac snqf flowrl:u64 sac:u32 snqf:lr1e3 sac:u128 snqf:u256 flowrl:u64+f32 "
+                                "flowrl:e128")
+    assert sorted(runs) == ["lb_flowrl", "lb_flowrl_e128", "lb_flowrl_u64", "lb_flowrl_u64_f32", "lb_sac",
+                            "lb_sac_u128", "lb_sac_u32", "lb_snqf", "lb_snqf_lr1e3", "lb_snqf_u256"]
     sampling = {"num_envs", "updates_per_step", "batch_size", "learning_starts", "eval_deterministic"}
     for name in ("lb_flowrl", "lb_snqf"):
         mod, args = runs[name]
@@ -218,21 +219,27 @@ def test_large_batch_run_is_the_reference_bar_the_sampling():
     _, args = runs["lb_sac"]
     assert (args.network, args.hidden, args.recent_fraction, args.obs_norm, args.target_entropy, args.init_alpha) == (
         "plain", 512, 0.2, False, -18.5, 0.01)
+    steps = {"updates_per_step", "batch_size"}
+    expected_changes = {"lb_flowrl_u64": steps, "lb_sac_u32": steps, "lb_sac_u128": steps, "lb_snqf_u256": steps,
+                        "lb_snqf_lr1e3": {"learning_rate"}, "lb_flowrl_u64_f32": steps | {"compute_dtype"},
+                        "lb_flowrl_e128": steps | {"num_envs"}}
     for name, (mod, args) in runs.items():
-        assert (args.impl, args.num_envs, args.compute_dtype, args.num_seeds) == ("jax", 1024, "bfloat16", 2)
+        assert (args.impl, args.num_seeds) == ("jax", 2)
+        assert args.num_envs == (128 if name.endswith("_e128") else 1024), name
+        assert args.compute_dtype == ("float32" if name.endswith("_f32") else "bfloat16"), name
         uses = args.updates_per_step * args.batch_size / args.num_envs  # sampled uses of each transition
         assert uses == 256, (name, uses)
         base = runs[name.split("_")[0] + "_" + name.split("_")[1]][1]
         changed = {k for k in vars(args) if getattr(args, k) != getattr(base, k)} - {"exp_name"}
-        assert changed == {"lb_flowrl_u64": {"updates_per_step", "batch_size"}, "lb_sac_u32": {
-            "updates_per_step", "batch_size"}, "lb_sac_u128": {"updates_per_step", "batch_size"},
-            "lb_snqf_lr1e3": {"learning_rate"}}.get(name, set()), (name, changed)
+        assert changed == expected_changes.get(name, set()), (name, changed)
+    assert (runs["lb_flowrl_u64_f32"][1].updates_per_step, runs["lb_flowrl_e128"][1].updates_per_step) == (64, 8)
     assert all("--impl warp " in line for line in large_batch_lines("flowrl sac", IMPL="warp"))
     assert all(" --num-seeds 3 " in line for line in large_batch_lines("flowrl sac:u64", SEEDS="3"))
 
 
 def test_large_batch_rejects_unknown_names():
-    for scripts, message in (("ppo", "unknown script 'ppo'"), ("sac:u7", "unknown variant 'u7'")):
+    for scripts, message in (("ppo", "unknown script 'ppo'"), ("sac:u7", "unknown variant 'u7'"),
+                             ("flowrl:u64+x", "unknown variant 'x'")):
         done = large_batch_dry_run(scripts)
         assert done.returncode == 2 and message in done.stderr, (scripts, done)
 
