@@ -237,6 +237,20 @@ def test_large_batch_run_is_the_reference_bar_the_sampling():
     assert all(" --num-seeds 3 " in line for line in large_batch_lines("flowrl sac:u64", SEEDS="3"))
 
 
+def test_readme_best_measured_command_is_the_measured_run():
+    """The README's `# the best measured so far` line trains what BENCHMARKS 4.26 measured, large_batch.sh's
+    flowrl:u64, on every field but those of the run itself (seeds, length, evaluation and checkpoint schedule)."""
+    lines = [line for line in (ROOT / "README.md").read_text().splitlines() if "# the best measured so far" in line]
+    assert len(lines) == 1, lines
+    _, readme = parse_command(lines[0].split("#")[0].removeprefix("python "))
+    _, measured = large_batch_commands("flowrl:u64")["lb_flowrl_u64"]
+    flowrl.validate_args(readme)
+    run_fields = {"exp_name", "num_seeds", "impl", "total_timesteps", "eval_every", "checkpoint_every", "save_buffer",
+                  "time_limit"}
+    differ = {k for k in vars(readme) if getattr(readme, k) != getattr(measured, k)}
+    assert differ <= run_fields, {k: (getattr(readme, k), getattr(measured, k)) for k in differ - run_fields}
+
+
 def test_large_batch_rejects_unknown_names():
     for scripts, message in (("ppo", "unknown script 'ppo'"), ("sac:u7", "unknown variant 'u7'"),
                              ("flowrl:u64+x", "unknown variant 'x'")):
