@@ -56,7 +56,10 @@ def worker(mode: str, num_envs: int, steps: int) -> dict:
     if mode.startswith("preload:"):
         def load():
             start = time.perf_counter()
-            wp.force_load(device=device, modules=registered, max_workers=int(mode.split(":")[1]))
+            try:
+                wp.force_load(device=device, modules=registered, max_workers=int(mode.split(":")[1]))
+            except Exception as e:  # reported in the row; the first call then builds what is missing
+                preload["error"] = repr(e)[:500]
             preload["s"] = time.perf_counter() - start
         thread = threading.Thread(target=load)
         thread.start()
@@ -74,7 +77,8 @@ def worker(mode: str, num_envs: int, steps: int) -> dict:
     modules = wp_context.user_modules
     return dict(mode=mode, num_envs=num_envs, steps=steps, env_s=round(t_env - t0, 1),
                 reset_s=round(t_reset - t_env, 1), compile_s=round(t_compile - t_reset, 1),
-                preload_s=round(preload["s"], 1) if preload else None, wait_for_preload_s=round(t_joined - t_compile, 1),
+                preload_s=round(preload["s"], 1) if preload else None, preload_error=preload.get("error"),
+                wait_for_preload_s=round(t_joined - t_compile, 1),
                 first_call_s=round(t_first - t_joined, 1), total_s=round(t_first - t0, 1),
                 modules_registered_at_env_build=len(registered),
                 modules_loaded=sum(bool(m.execs) for m in modules.values()),  # lazy: those the reset and step need
