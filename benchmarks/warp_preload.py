@@ -1,4 +1,4 @@
-"""Warp's kernel build on a fresh machine: where it goes, and whether preloading in parallel hides it (issue 42).
+"""Warp's kernel build on a fresh machine, and whether building it beside the XLA compile hides it (issue 42).
 
 With a CUDA driver of 12.3 or newer, MuJoCo Warp's modules are compiled one after another as the first env step
 launches them, inside the training chunk's first call (docs/BENCHMARKS.md 4.22, 4.26: 100-200 s on a fresh machine,
@@ -6,7 +6,7 @@ the largest part of a cold start with Warp). `warp.force_load(device, modules, m
 modules in W threads. Here each mode runs in its own process with an empty Warp kernel cache (WARP_CACHE_PATH), so
 every mode builds every kernel it needs:
 
-    python benchmarks/warp_preload.py                          # modes lazy, preload:4, preload:16, 1024 envs
+    python benchmarks/warp_preload.py                          # modes lazy, warmstep:0, warmstep:16; 1024 envs
     python benchmarks/warp_preload.py --modes lazy preload:16 --num-envs 1024 --steps 10
 
 - `lazy`: build the env, compile and run the reset, compile a `--steps`-step random rollout, run it (the kernels are
@@ -15,6 +15,10 @@ every mode builds every kernel it needs:
   then (`warp._src.context.user_modules`, a private registry: the modules imported with MuJoCo Warp, used or not)
   with W workers, while the main thread compiles; it is joined before the rollout's first call. Kernels that MuJoCo
   Warp creates only when a step first runs (its per-model "unique" modules) are still built at that call.
+- `warmstep:W`: the thread force-loads the registered modules as `preload:W` does (`warmstep:0`: not at all), then
+  runs one MuJoCo Warp step of one world on the env's model (`mujoco_warp.step`, outside JAX), which creates and
+  builds every module the step launches, the unique ones included, as the first call would: the same modules by
+  their hashes, so the first call finds them built (`modules_created_by_first_call` 0).
 
 Each process prints one JSON line: seconds for the env build, reset, rollout compile, preload (its own wall time)
 and the first call, the total from the env build to the end of the first call, and module counts (registered when
@@ -53,11 +57,18 @@ def worker(mode: str, num_envs: int, steps: int) -> dict:
     t_env = time.perf_counter()
     registered = list(wp_context.user_modules.values())
     preload = {}
-    if mode.startswith("preload:"):
+    if mode != "lazy":
         def load():
             start = time.perf_counter()
             try:
-                wp.force_load(device=device, modules=registered, max_workers=int(mode.split(":")[1]))
+                workers = int(mode.split(":")[1])
+                if mode.startswith("preload:") or workers:  # warmstep:0 is the step alone
+                    wp.force_load(device=device, modules=registered, max_workers=workers)
+                if mode.startswith("warmstep:"):  # one MuJoCo Warp step of one world creates the unique modules
+                    import mujoco.mjx.third_party.mujoco_warp as mjw
+                    with wp.ScopedDevice(device):
+                        mjw.step(mjw.put_model(env.mj_model), mjw.make_data(env.mj_model, nworld=1, njmax=env.njmax))
+                        wp.synchronize_device(device)
             except Exception as e:  # reported in the row; the first call then builds what is missing
                 preload["error"] = repr(e)[:500]
             preload["s"] = time.perf_counter() - start
@@ -68,7 +79,7 @@ def worker(mode: str, num_envs: int, steps: int) -> dict:
     t_reset = time.perf_counter()
     compiled = random_rollout_fn(env, steps).lower(state, jax.random.PRNGKey(1)).compile()
     t_compile = time.perf_counter()
-    if mode.startswith("preload:"):
+    if mode != "lazy":
         thread.join()
     t_joined = time.perf_counter()
     before = set(wp_context.user_modules)
@@ -87,15 +98,16 @@ def worker(mode: str, num_envs: int, steps: int) -> dict:
 
 def main():
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--modes", nargs="+", default=["lazy", "preload:4", "preload:16"])
+    p.add_argument("--modes", nargs="+", default=["lazy", "warmstep:0", "warmstep:16"])
     p.add_argument("--num-envs", type=int, default=1024)
     p.add_argument("--steps", type=int, default=10)
     p.add_argument("--timeout", type=int, default=480, help="seconds allowed per mode's process")
     p.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     a = p.parse_args()
     for mode in a.modes:
-        if mode != "lazy" and not (mode.startswith("preload:") and mode.split(":")[1].isdigit()):
-            p.error(f"unknown mode {mode!r}: 'lazy' or 'preload:W' with W worker threads")
+        kind, _, workers = mode.partition(":")
+        if mode != "lazy" and not (kind in ("preload", "warmstep") and workers.isdigit()):
+            p.error(f"unknown mode {mode!r}: 'lazy', or 'preload:W' or 'warmstep:W' with W worker threads")
     if a.worker:
         print(json.dumps(worker(a.worker, a.num_envs, a.steps)), flush=True)
         return
