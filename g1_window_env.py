@@ -393,6 +393,22 @@ class G1WindowEnv:
                         t=jnp.zeros((), jnp.int32), episode_return=zero, key=key, task=head_pos0,
                         info=self._info())
 
+    def build_warp_kernels(self, device: jax.Device | None = None) -> float:
+        """Compile and load the MuJoCo Warp kernels that `step` launches, by one step of one world outside JAX, so
+        that the first jitted call finds them built instead of building them one by one; safe to run in a thread
+        while XLA compiles (benchmarks/warp_preload.py, docs/BENCHMARKS.md 4.27). Returns its seconds; 0 with 'jax'."""
+        if self.impl != "warp":
+            return 0.0
+        import warp as wp
+        from mujoco.mjx.third_party import mujoco_warp as mjw
+
+        start = time.perf_counter()
+        device = device or jax.devices()[0]
+        with wp.ScopedDevice(f"cuda:{device.id}" if device.platform == "gpu" else "cpu"):
+            mjw.step(mjw.put_model(self.mj_model), mjw.make_data(self.mj_model, nworld=1, njmax=self.njmax))
+            wp.synchronize_device()
+        return time.perf_counter() - start
+
     def physics_step(self, data, action):
         """Map an action in [-1, 1] onto ctrl and run FRAME_SKIP MuJoCo steps."""
         ctrl = self.ctrl_lo + (action + 1.0) * 0.5 * (self.ctrl_hi - self.ctrl_lo)

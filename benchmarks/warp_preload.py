@@ -16,7 +16,7 @@ every mode builds every kernel it needs:
   with W workers, while the main thread compiles; it is joined before the rollout's first call. Kernels that MuJoCo
   Warp creates only when a step first runs (its per-model "unique" modules) are still built at that call.
 - `warmstep:W`: the thread force-loads the registered modules as `preload:W` does (`warmstep:0`: not at all), then
-  runs one MuJoCo Warp step of one world on the env's model (`mujoco_warp.step`, outside JAX), which creates and
+  runs `G1WindowEnv.build_warp_kernels`: one MuJoCo Warp step of one world on the env's model outside JAX, which
   builds every module the step launches, the unique ones included, as the first call would: the same modules by
   their hashes, so the first call finds them built (`modules_created_by_first_call` 0).
 
@@ -65,10 +65,7 @@ def worker(mode: str, num_envs: int, steps: int) -> dict:
                 if mode.startswith("preload:") or workers:  # warmstep:0 is the step alone
                     wp.force_load(device=device, modules=registered, max_workers=workers)
                 if mode.startswith("warmstep:"):  # one MuJoCo Warp step of one world creates the unique modules
-                    import mujoco.mjx.third_party.mujoco_warp as mjw
-                    with wp.ScopedDevice(device):
-                        mjw.step(mjw.put_model(env.mj_model), mjw.make_data(env.mj_model, nworld=1, njmax=env.njmax))
-                        wp.synchronize_device(device)
+                    env.build_warp_kernels()
             except Exception as e:  # reported in the row; the first call then builds what is missing
                 preload["error"] = repr(e)[:500]
             preload["s"] = time.perf_counter() - start
