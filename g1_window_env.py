@@ -245,6 +245,12 @@ class EnvConfig:
         return EnvConfig(solver="newton", iterations=100, ls_iterations=50, eulerdamp=True)
 
 
+def warp_device(device: jax.Device | None = None) -> str:
+    """Warp's name for a JAX device (by default the first): 'cuda:<id>' on a GPU, else 'cpu'."""
+    device = device or jax.devices()[0]
+    return f"cuda:{device.id}" if device.platform == "gpu" else "cpu"
+
+
 def resolve_impl(impl: str) -> str:
     if impl not in ("auto", "jax", "warp"):
         raise ValueError(f"impl must be 'auto', 'jax' or 'warp', got {impl!r}.")
@@ -403,8 +409,7 @@ class G1WindowEnv:
         from mujoco.mjx.third_party import mujoco_warp as mjw
 
         start = time.perf_counter()
-        device = device or jax.devices()[0]
-        with wp.ScopedDevice(f"cuda:{device.id}" if device.platform == "gpu" else "cpu"):
+        with wp.ScopedDevice(warp_device(device)):
             mjw.step(mjw.put_model(self.mj_model), mjw.make_data(self.mj_model, nworld=1, njmax=self.njmax))
             wp.synchronize_device()
         return time.perf_counter() - start

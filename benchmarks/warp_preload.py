@@ -49,22 +49,22 @@ def worker(mode: str, num_envs: int, steps: int) -> dict:
         raise SystemExit("warp_preload.py: needs warp-lang (pip install -e \".[warp]\")") from None
 
     sys.path.insert(0, str(ROOT))
-    from g1_window_env import EnvConfig, G1WindowEnv, random_rollout_fn
+    from g1_window_env import EnvConfig, G1WindowEnv, random_rollout_fn, warp_device
 
-    device = wp.get_device("cuda:0" if jax.default_backend() == "gpu" else "cpu")  # where MJX's Warp kernels run
+    kind, _, workers = mode.partition(":")  # main() checked the mode
     t0 = time.perf_counter()
     env = G1WindowEnv(EnvConfig(impl="warp"), num_envs=num_envs)
     t_env = time.perf_counter()
     registered = list(wp_context.user_modules.values())
     preload = {}
-    if mode != "lazy":
+    thread = None
+    if kind != "lazy":
         def load():
             start = time.perf_counter()
             try:
-                workers = int(mode.split(":")[1])
-                if mode.startswith("preload:") or workers:  # warmstep:0 is the step alone
-                    wp.force_load(device=device, modules=registered, max_workers=workers)
-                if mode.startswith("warmstep:"):  # one MuJoCo Warp step of one world creates the unique modules
+                if kind == "preload" or int(workers):  # warmstep:0 is the step alone
+                    wp.force_load(device=warp_device(), modules=registered, max_workers=int(workers))
+                if kind == "warmstep":  # one MuJoCo Warp step of one world creates the unique modules
                     env.build_warp_kernels()
             except Exception as e:  # reported in the row; the first call then builds what is missing
                 preload["error"] = repr(e)[:500]
@@ -76,7 +76,7 @@ def worker(mode: str, num_envs: int, steps: int) -> dict:
     t_reset = time.perf_counter()
     compiled = random_rollout_fn(env, steps).lower(state, jax.random.PRNGKey(1)).compile()
     t_compile = time.perf_counter()
-    if mode != "lazy":
+    if thread:
         thread.join()
     t_joined = time.perf_counter()
     before = set(wp_context.user_modules)

@@ -22,6 +22,7 @@ def test_prebuilt_warp_kernels_leave_the_first_step_nothing_to_build():
 
     env = G1WindowEnv(EnvConfig(impl="warp"), num_envs=2)
     assert env.build_warp_kernels() > 0
+
     def kernels():  # the modules that hold kernels (MJX's FFI wrapper registers one without) and those loaded
         with_kernels = {name for name, m in wp_context.user_modules.items() if m.kernels}
         return with_kernels, {name for name in with_kernels if wp_context.user_modules[name].execs}
